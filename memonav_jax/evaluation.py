@@ -1,0 +1,86 @@
+"""Jitted batch evaluation: every episode of a pool runs in its own env, all in parallel.
+
+Each env starts on its own episode (`NavEnv.reset_to`), auto-reset is off, and the first `done`
+of each env latches that episode's measures; the whole episode loop is one `lax.scan` of
+`max_steps` steps.  Datasets larger than `chunk` episodes run chunk by chunk.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from memonav_jax.agent import memory as graph_memory
+from memonav_jax.env.navenv import EnvParams
+from memonav_jax.train.rollout import Actor, RolloutCarry
+from memonav_jax.agent import policy
+
+MEASURES = ("episode/success", "episode/spl", "episode/progress", "episode/ppl", "episode/reference_ppl",
+            "episode/goals_reached", "episode/path_length", "episode/steps")
+
+
+@struct.dataclass
+class EpisodeRecord:
+    """Per-episode results (leading axis E): the `MEASURES`, plus node counts at the end."""
+
+    measures: dict
+    nodes: jnp.ndarray
+    forgotten: jnp.ndarray
+    done: jnp.ndarray
+
+
+def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, episode_ids, key,
+                 greedy: bool = False, forgetting: bool | None = None) -> EpisodeRecord:
+    """Plays pool episodes `episode_ids` (E,) to the end (or max_steps). Returns `EpisodeRecord` (E)."""
+    env = actor.env
+    num = episode_ids.shape[0]
+    k_reset, k_run = jax.random.split(key)
+    env_state = jax.vmap(env.reset_to, in_axes=(None, 0, 0))(env_params, episode_ids, jax.random.split(k_reset, num))
+    carry = RolloutCarry(env_state, policy.initial_agent_state(actor.cfg, num))
+    record = EpisodeRecord(
+        measures={k: jnp.zeros(num, env_state.info[k].dtype) for k in MEASURES},
+        nodes=jnp.zeros(num, jnp.int32), forgotten=jnp.zeros(num, jnp.int32), done=jnp.zeros(num, bool),
+    )
+
+    def body(state, k):
+        c, rec = state
+        action, _, _, _, _, agent_state = actor.act(variables, loc_variables, c, k, greedy=greedy, forgetting=forgetting)
+        nxt = jax.vmap(env.step, in_axes=(None, 0, 0, None))(env_params, c.env_state, action, False)
+        first = nxt.done & ~rec.done
+        latch = lambda new, old: jnp.where(first, new, old)
+        mem = agent_state.memory
+        rec = EpisodeRecord(
+            measures={k2: latch(nxt.info[k2], rec.measures[k2]) for k2 in MEASURES},
+            nodes=latch(jax.vmap(graph_memory.num_nodes)(mem), rec.nodes),
+            forgotten=latch(jax.vmap(graph_memory.num_forgotten)(mem), rec.forgotten),
+            done=rec.done | nxt.done,
+        )
+        return (RolloutCarry(nxt, agent_state), rec), None
+
+    (_, record), _ = jax.lax.scan(body, (carry, record), jax.random.split(k_run, env.config.max_steps))
+    return record
+
+
+def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams, key, chunk: int = 1024,
+                  greedy: bool = False, forgetting: bool | None = None, progress=None) -> dict:
+    """Runs every episode of `env_params.pool`; returns numpy per-episode arrays keyed by measure name.
+
+    `progress`, if given, is called with the number of episodes finished after each chunk.
+    """
+    import numpy as np
+
+    total = env_params.num_episodes
+    run = jax.jit(run_episodes, static_argnums=(0,), static_argnames=("greedy", "forgetting"))
+    parts = []
+    for lo in range(0, total, chunk):
+        ids = jnp.arange(lo, min(lo + chunk, total), dtype=jnp.int32)
+        rec = run(actor, variables, loc_variables, env_params, ids, jax.random.fold_in(key, lo),
+                  greedy=greedy, forgetting=forgetting)
+        parts.append(jax.device_get(rec))
+        if progress is not None:
+            progress(int(ids.shape[0]))
+    out = {k.split("/")[1]: np.concatenate([p.measures[k] for p in parts]) for k in MEASURES}
+    out["nodes"] = np.concatenate([p.nodes for p in parts])
+    out["forgotten"] = np.concatenate([p.forgotten for p in parts])
+    return out

@@ -1,0 +1,60 @@
+"""`python -m memonav_jax.train [--config CONFIG] [--run-dir DIR] [--resume] [key=value ...]`"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+EPILOG = """overrides: dotted config keys, e.g.  ppo.lr=3e-4  ppo.num_envs=64  agent.variant=vgm
+examples:
+  python -m memonav_jax.train                                   # default MemoNav, default scenes
+  python -m memonav_jax.train --config configs/quick.yaml --run-dir runs/quick
+  python -m memonav_jax.train --run-dir runs/quick --resume     # continue a run"""
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(
+        prog="python -m memonav_jax.train", description="Train a MemoNav / VGM / CNN-LSTM agent "
+        "(stages: F_loc pretraining, behaviour cloning, PPO) on procedural MJX scenes.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", help="YAML config file (default: built-in MemoNav defaults)")
+    parser.add_argument("--run-dir", help="output directory (default: runs/<variant>-<time>)")
+    parser.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --run-dir")
+    parser.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard event files")
+    parser.add_argument("overrides", nargs="*", help="dotted config overrides key=value")
+    return parser.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    from memonav_jax.configlib import ConfigError
+    from memonav_jax.config import load_config
+    from memonav_jax.train.checkpoint import CheckpointError
+
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.resume and not args.run_dir:
+        print("error: --resume needs --run-dir (the run to continue)", file=sys.stderr)
+        return 2
+    run_dir = args.run_dir or f"runs/{cfg.agent.variant}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+    from memonav_jax.train import job
+
+    try:
+        job.run(cfg, run_dir, resume=args.resume, tensorboard=not args.no_tensorboard)
+    except (CheckpointError, ConfigError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except job.TrainingDiverged as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 3
+    print(f"done: {run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""Orbax checkpoints of a run: the full train state (and rollout carry) plus JSON metadata.
+
+Layout: `RUN_DIR/checkpoints/<step>/{state, meta}` where `step` counts updates over all stages
+and `meta` holds the stage, the stage's update count and the resolved config.  Orbax writes each
+step to a temporary folder and renames it when complete, so an interrupted save never replaces the
+last good checkpoint.  Any failure to read is raised as `CheckpointError` with the path.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, partial, corrupted or does not match the run."""
+
+
+class Checkpointer:
+    """Saves and restores `(tree, meta)` pairs under `directory` (keeps the newest `keep`)."""
+
+    def __init__(self, directory: str | os.PathLike, keep: int = 3, create: bool = True):
+        self.directory = Path(directory).absolute()
+        if not create and not self.directory.is_dir():
+            raise CheckpointError(f"no checkpoint directory at {self.directory}")
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create, enable_async_checkpointing=False)
+        self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
+
+    def save(self, step: int, tree: Any, meta: dict) -> None:
+        """Writes checkpoint `step` (blocking, atomic)."""
+        self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(tree),
+                                                         meta=ocp.args.JsonSave(meta)), force=True)
+        self.manager.wait_until_finished()
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def read_meta(self, step: int | None = None) -> dict:
+        """The metadata of checkpoint `step` (default: the latest)."""
+        step = self._require_step(step)
+        meta_file = self.directory / str(step) / "meta" / "metadata"
+        try:
+            return json.loads(meta_file.read_text())
+        except (OSError, ValueError) as exc:
+            raise CheckpointError(f"checkpoint {self.directory / str(step)} has no readable metadata ({exc}); "
+                                  "it is partial or corrupted — delete it to fall back to an earlier one") from exc
+
+    def restore(self, like: Any, step: int | None = None) -> tuple[Any, dict]:
+        """Restores checkpoint `step` (default latest) into the structure of `like`."""
+        step = self._require_step(step)
+        meta = self.read_meta(step)
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)
+        try:
+            restored = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+        except Exception as exc:  # orbax raises many types for damaged files
+            raise CheckpointError(f"cannot restore checkpoint {self.directory / str(step)}: {type(exc).__name__}: "
+                                  f"{str(exc).splitlines()[0] if str(exc) else ''}") from exc
+        tree = restored["state"]
+        check_finite_structure(like, tree, self.directory / str(step))
+        return tree, meta
+
+    def _require_step(self, step: int | None) -> int:
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no checkpoint found in {self.directory}")
+        if not (self.directory / str(step)).is_dir():
+            raise CheckpointError(f"checkpoint step {step} does not exist in {self.directory}")
+        return step
+
+
+def check_finite_structure(like: Any, tree: Any, where: Path) -> None:
+    """Raises CheckpointError if `tree` differs from `like` in structure or shapes."""
+    want = jax.tree_util.tree_structure(like)
+    got = jax.tree_util.tree_structure(tree)
+    if want != got:
+        raise CheckpointError(f"checkpoint {where} does not match this run's state structure")
+    for a, b in zip(jax.tree_util.tree_leaves(like), jax.tree_util.tree_leaves(tree)):
+        if np.shape(a) != np.shape(b):
+            raise CheckpointError(f"checkpoint {where} has an array of shape {np.shape(b)} where {np.shape(a)} was expected")

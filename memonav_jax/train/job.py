@@ -1,0 +1,242 @@
+"""The training job: runs the stages a config names (pretrain → bc → ppo) with checkpoints.
+
+Each stage is a host loop over one jitted update function; the loop only logs, evaluates,
+refreshes episode pools and checkpoints.  Checkpoint steps are global: a stage's updates are
+numbered after all updates of the stages before it, so a resumed run finds its place from the
+latest checkpoint's metadata alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from memonav_jax import configlib
+from memonav_jax.agent import policy
+from memonav_jax.config import Config
+from memonav_jax.evaluation import evaluate_pool
+from memonav_jax.train import bc, ppo, pretrain, world
+from memonav_jax.train.checkpoint import Checkpointer, CheckpointError
+from memonav_jax.train.logging import RunLogger, progress_bar, short_postfix
+from memonav_jax.train.rollout import Actor
+from memonav_jax.train.state import TrainState, new_train_state
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss or parameter became NaN/inf; the last good checkpoint is left in place."""
+
+
+def stage_lengths(cfg: Config) -> dict[str, int]:
+    return {"pretrain": cfg.pretrain.steps, "bc": cfg.bc.updates, "ppo": cfg.ppo.updates}
+
+
+class Job:
+    """One run directory: config, scene banks, env, logger, checkpointer."""
+
+    def __init__(self, cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: bool = True):
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.checkpoints = Checkpointer(self.run_dir / "checkpoints", keep=cfg.run.keep_checkpoints)
+        self.resume_meta = self._resume_meta() if resume else None
+        configlib.save_yaml(cfg, self.run_dir / "config.yaml")
+        self.env = world.make_env(cfg)
+        self.actor = Actor(self.env, cfg.agent)
+        self.train_bank = world.scene_bank(cfg, "train")
+        self.val_bank = world.scene_bank(cfg, "val")
+        self.logger = RunLogger(self.run_dir, tensorboard=tensorboard)
+        self.offsets = self._stage_offsets()
+        self.key = jax.random.PRNGKey(cfg.run.seed)
+
+    def _resume_meta(self) -> dict | None:
+        if self.checkpoints.latest_step() is None:
+            raise CheckpointError(f"--resume given but {self.checkpoints.directory} holds no checkpoint")
+        meta = self.checkpoints.read_meta()
+        saved = meta.get("config")
+        if saved is not None and saved != configlib.to_dict(self.cfg):
+            raise CheckpointError("the checkpoint was written with another config; resume with the run's own "
+                                  f"config ({self.run_dir / 'config.yaml'}) or start a new run directory")
+        return meta
+
+    def _stage_offsets(self) -> dict[str, int]:
+        lengths, offsets, total = stage_lengths(self.cfg), {}, 0
+        for stage in self.cfg.run.stages:
+            offsets[stage] = total
+            total += lengths[stage]
+        return offsets
+
+    # -- bookkeeping shared by the stages ----------------------------------------------------
+    def resume_for(self, stage: str):
+        """The (tree-like → restored tree, stage update) to resume `stage` from, or None."""
+        meta = self.resume_meta
+        if meta is None or meta["stage"] != stage:
+            return None
+        return meta
+
+    def skip(self, stage: str) -> bool:
+        """True for stages that finished before the checkpoint we resume from."""
+        if self.resume_meta is None:
+            return False
+        stages = list(self.cfg.run.stages)
+        return stages.index(stage) < stages.index(self.resume_meta["stage"])
+
+    def save(self, stage: str, update: int, tree, completed: bool = False) -> None:
+        meta = {"stage": stage, "stage_update": int(update), "completed": completed,
+                "config": configlib.to_dict(self.cfg)}
+        self.checkpoints.save(self.offsets[stage] + int(update), tree, meta)
+
+    def restore(self, stage: str, like):
+        tree, meta = self.checkpoints.restore(like)
+        return tree, int(meta["stage_update"])
+
+    def check_finite(self, stage: str, update: int, metrics: dict) -> None:
+        bad = [k for k, v in metrics.items() if not math.isfinite(v)]
+        if bad:
+            raise TrainingDiverged(
+                f"{stage} update {update}: non-finite {', '.join(sorted(bad))}; training stopped and the last good "
+                f"checkpoint in {self.checkpoints.directory} is kept (lower the learning rate or check the data)")
+
+    def log(self, stage: str, update: int, metrics: dict) -> dict:
+        return self.logger.log(self.offsets[stage] + update, metrics)
+
+    def params_for(self, pool_round: int, purpose: int, bank, kind: str, count: int):
+        seed = world.pool_seed(self.cfg.run.seed, pool_round, purpose)
+        return world.episode_params(self.env, bank, kind, count, seed)
+
+
+def fresh_policy(cfg: Config, key):
+    pano = cfg.env.panorama
+    return policy.init_params(cfg.agent, key, obs_shape=(pano.height, pano.width))
+
+
+def fresh_loc(actor: Actor, cfg: Config, key):
+    pano = cfg.env.panorama
+    rgb = jnp.zeros((1, pano.height, pano.width, 3), jnp.uint8)
+    depth = jnp.zeros((1, pano.height, pano.width, 1), jnp.float32)
+    return actor.loc_net.init(key, rgb, depth)
+
+
+def run_pretrain(job: Job, loc_variables):
+    """Stage 1: contrastive F_loc. Returns the trained F_loc variables."""
+    cfg, pcfg = job.cfg, job.cfg.pretrain
+    optimizer = optax.adam(pcfg.lr)
+    state = pretrain.PretrainState(loc_variables, optimizer.init(loc_variables), jnp.int32(0),
+                                   jax.random.fold_in(job.key, 1))
+    start = 0
+    if job.resume_for("pretrain"):
+        state, start = job.restore("pretrain", state)
+    update = jax.jit(lambda s: pretrain.pretrain_update(job.actor.loc_net, optimizer, pcfg, cfg.env.panorama, job.train_bank, s))
+    recall = jax.jit(lambda v, k: pretrain.evaluate_recall(job.actor.loc_net, v, pcfg, cfg.env.panorama, job.val_bank, k))
+    bar = progress_bar("pretrain", pcfg.steps, start)
+    for step in range(start + 1, pcfg.steps + 1):
+        state, metrics = update(state)
+        if step % cfg.run.log_every == 0 or step % pcfg.eval_every == 0 or step == pcfg.steps:
+            metrics = dict(metrics)
+            if step % pcfg.eval_every == 0 or step == pcfg.steps:
+                metrics["pretrain/val_recall_at_1"] = recall(state.variables, jax.random.PRNGKey(step))
+            plain = job.log("pretrain", step, metrics)
+            job.check_finite("pretrain", step, plain)
+            bar.set_postfix(short_postfix(plain, ("pretrain/loss", "pretrain/val_recall_at_1")))
+        if step % cfg.run.checkpoint_every == 0 or step == pcfg.steps:
+            job.save("pretrain", step, state, completed=step == pcfg.steps)
+        bar.update(1)
+    bar.close()
+    return state.variables
+
+
+def validate(job: Job, variables, loc_variables, step: int) -> dict:
+    """Val SR/SPL on a fixed pool of `eval.episodes` episodes."""
+    ecfg = job.cfg.eval
+    params = job.params_for(0, 9, job.val_bank, ecfg.kind, ecfg.episodes)
+    res = evaluate_pool(job.actor, variables, loc_variables, params, jax.random.PRNGKey(step), greedy=ecfg.greedy)
+    return {"eval/success": res["success"].mean(), "eval/spl": res["spl"].mean(), "eval/steps": res["steps"].mean()}
+
+
+def run_bc(job: Job, variables, loc_variables):
+    """Stage 2: behaviour cloning. Returns the policy variables."""
+    cfg, bcfg = job.cfg, job.cfg.bc
+    state = new_train_state(variables, loc_variables, bc.bc_optimizer(bcfg), jax.random.fold_in(job.key, 2))
+    start = 0
+    if job.resume_for("bc"):
+        state, start = job.restore("bc", state)
+    update = jax.jit(lambda p, s: bc.bc_update(job.actor, bcfg, p, s))
+    return policy_loop(job, "bc", bcfg.updates, start, state, lambda p, s, c: (*update(p, s), c), None,
+                       ("bc/action_ce", "bc/accuracy"))
+
+
+def run_ppo(job: Job, variables, loc_variables):
+    """Stage 3: PPO. Returns the policy variables."""
+    cfg, pcfg = job.cfg, job.cfg.ppo
+    state = new_train_state(variables, loc_variables, ppo.ppo_optimizer(pcfg), jax.random.fold_in(job.key, 3))
+    params0 = job.params_for(0, 3, job.train_bank, cfg.pool.kind, cfg.pool.size)
+    carry = job.actor.initial_carry(params0, jax.random.fold_in(job.key, 4), pcfg.num_envs)
+    start = 0
+    if job.resume_for("ppo"):
+        (state, carry), start = job.restore("ppo", (state, carry))
+    update = jax.jit(lambda p, s, c: ppo.ppo_update(job.actor, pcfg, p, s, c))
+
+    def step_fn(p, s, c):
+        s, c, m = update(p, s, c)
+        return s, m, c
+
+    return policy_loop(job, "ppo", pcfg.updates, start, state, step_fn, carry,
+                       ("train/success", "train/spl", "train/policy"))
+
+
+def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState, step_fn, carry, shown):
+    """The host loop shared by BC and PPO: pool refresh, update, log, validate, checkpoint."""
+    cfg = job.cfg
+    purpose = {"bc": 2, "ppo": 3}[stage]
+    bar = progress_bar(stage, total, start)
+    params, pool_round, tick = None, None, time.perf_counter()
+    steps_per_update = (cfg.bc.num_envs * cfg.bc.clip_len if stage == "bc" else cfg.ppo.num_envs * cfg.ppo.rollout_len)
+    for update in range(start + 1, total + 1):
+        round_index = (update - 1) // cfg.pool.refresh_every
+        if round_index != pool_round:
+            params, pool_round = job.params_for(round_index, purpose, job.train_bank, cfg.pool.kind, cfg.pool.size), round_index
+        state, metrics, carry = step_fn(params, state, carry)
+        logged = update % cfg.run.log_every == 0 or update == total
+        if logged or update % cfg.eval.every == 0:
+            metrics = dict(metrics)
+            jax.block_until_ready(state.params)
+            now = time.perf_counter()
+            metrics[f"{stage}/sps"] = steps_per_update * (cfg.run.log_every if logged else 1) / (now - tick)
+            tick = now
+            if update % cfg.eval.every == 0 or update == total:
+                metrics.update(validate(job, state.variables, state.loc_variables, update))
+            plain = job.log(stage, update, metrics)
+            job.check_finite(stage, update, plain)
+            bar.set_postfix(short_postfix(plain, shown + (f"{stage}/sps", "eval/success")))
+        if update % cfg.run.checkpoint_every == 0 or update == total:
+            job.save(stage, update, state if carry is None else (state, carry), completed=update == total)
+        bar.update(1)
+    bar.close()
+    return state.variables, state.loc_variables
+
+
+def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: bool = True):
+    """Runs every stage of `cfg.run.stages`. Returns (policy variables, F_loc variables)."""
+    job = Job(cfg, run_dir, resume=resume, tensorboard=tensorboard)
+    try:
+        k_pol, k_loc = jax.random.split(jax.random.fold_in(job.key, 0))
+        variables, loc_variables = fresh_policy(cfg, k_pol), fresh_loc(job.actor, cfg, k_loc)
+        for stage in cfg.run.stages:
+            if job.skip(stage):
+                continue
+            if stage == "pretrain":
+                loc_variables = run_pretrain(job, loc_variables)
+            elif stage == "bc":
+                variables, loc_variables = run_bc(job, variables, loc_variables)
+            else:
+                variables, loc_variables = run_ppo(job, variables, loc_variables)
+            job.resume_meta = None
+    finally:
+        job.logger.close()
+    return variables, loc_variables

@@ -1,0 +1,86 @@
+"""Pure loss pieces: GAE, the clipped PPO objective, behaviour cloning and the auxiliary losses.
+
+Array shapes use T (time) and B (envs); every function is jittable and has no state.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+
+def gae(reward, value, done, last_value, gamma: float, lam: float):
+    """Generalised advantage estimation over a rollout segment.
+
+    reward, value: (T, B) float32; done: (T, B) bool (the episode ended after step t);
+    last_value: (B,) value of the observation after the segment.
+    Returns (advantages (T, B), returns (T, B)).
+    """
+    next_value = jnp.concatenate([value[1:], last_value[None]], axis=0)
+    not_done = 1.0 - done.astype(jnp.float32)
+    delta = reward + gamma * next_value * not_done - value
+
+    def backward(carry, xs):
+        d, nd = xs
+        carry = d + gamma * lam * nd * carry
+        return carry, carry
+
+    _, adv = jax.lax.scan(backward, jnp.zeros_like(last_value), (delta, not_done), reverse=True)
+    return adv, adv + value
+
+
+def normalise(x, eps: float = 1e-5):
+    """(x − mean) / (std + eps) over all elements (REFERENCE §10.3)."""
+    return (x - x.mean()) / (x.std() + eps)
+
+
+def categorical_log_prob(logits, action):
+    """log π(action) for logits (..., A) and int actions (...)."""
+    logp = jax.nn.log_softmax(logits)
+    return jnp.take_along_axis(logp, action[..., None], axis=-1)[..., 0]
+
+
+def categorical_entropy(logits):
+    """Entropy (...) of categorical distributions with logits (..., A)."""
+    logp = jax.nn.log_softmax(logits)
+    return -jnp.sum(jnp.exp(logp) * logp, axis=-1)
+
+
+def auxiliary_losses(have_been_logit, distance_logit, have_been, target_score, weight):
+    """REFERENCE §8: BCE(have_been) and MSE(sigmoid(distance), score), averaged with `weight`.
+
+    All arrays (T, B); weight (T, B) float32 (1 for steps that count).
+    Returns (have_been_loss, distance_loss) scalars.
+    """
+    bce = optax.sigmoid_binary_cross_entropy(have_been_logit, have_been)
+    mse = jnp.square(jax.nn.sigmoid(distance_logit) - target_score)
+    denom = jnp.maximum(weight.sum(), 1.0)
+    return (bce * weight).sum() / denom, (mse * weight).sum() / denom
+
+
+def ppo_losses(logits, value, action, old_log_prob, old_value, advantages, returns, clip: float):
+    """The clipped PPO policy and value losses and the entropy, all (T, B) in, scalars out.
+
+    The value loss is clipped around the rollout's value as in the reference (§10.3).
+    Returns a dict: policy, value, entropy, approx_kl, clip_fraction.
+    """
+    log_prob = categorical_log_prob(logits, action)
+    ratio = jnp.exp(log_prob - old_log_prob)
+    unclipped = ratio * advantages
+    clipped = jnp.clip(ratio, 1.0 - clip, 1.0 + clip) * advantages
+    value_clipped = old_value + jnp.clip(value - old_value, -clip, clip)
+    value_loss = 0.5 * jnp.maximum(jnp.square(value - returns), jnp.square(value_clipped - returns)).mean()
+    return {
+        "policy": -jnp.minimum(unclipped, clipped).mean(),
+        "value": value_loss,
+        "entropy": categorical_entropy(logits).mean(),
+        "approx_kl": ((ratio - 1.0) - (log_prob - old_log_prob)).mean(),
+        "clip_fraction": (jnp.abs(ratio - 1.0) > clip).astype(jnp.float32).mean(),
+    }
+
+
+def behaviour_cloning_loss(logits, expert_action, weight):
+    """Cross-entropy of the policy's logits (T, B, A) against expert actions (T, B), weighted (T, B)."""
+    ce = -categorical_log_prob(logits, expert_action)
+    return (ce * weight).sum() / jnp.maximum(weight.sum(), 1.0)

@@ -1,0 +1,171 @@
+"""Rollouts over vmapped envs, and the replay that recomputes the agent along a stored segment.
+
+A segment stores, per step, only what replays it (DESIGN.md "PPO storage"): the pose and episode
+indices (the panorama is re-rendered from them), the frozen F_loc embedding (the memory is rebuilt
+from it), the flags and the PPO quantities — never a 100×512 memory per step.  The agent state at
+the segment start is kept once.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from memonav_jax.agent import policy
+from memonav_jax.agent.agent_config import AgentConfig
+from memonav_jax.agent.encoders import LocalizationEncoder
+from memonav_jax.env.navenv import EnvParams, NavEnv, NavState
+
+
+@struct.dataclass
+class StepRecord:
+    """One step of a segment; a stored segment has leading axes (T, B) on every field.
+
+    episode, goal_index, step: int32; pose: (3,) f32; loc: (D,) f32 F_loc embedding;
+    episode_start, goal_changed, done: bool; action: int32; log_prob, value, reward: f32;
+    have_been, target_score: f32 auxiliary labels of the observation.
+    """
+
+    episode: jnp.ndarray
+    goal_index: jnp.ndarray
+    step: jnp.ndarray
+    pose: jnp.ndarray
+    loc: jnp.ndarray
+    episode_start: jnp.ndarray
+    goal_changed: jnp.ndarray
+    action: jnp.ndarray
+    log_prob: jnp.ndarray
+    value: jnp.ndarray
+    reward: jnp.ndarray
+    done: jnp.ndarray
+    have_been: jnp.ndarray
+    target_score: jnp.ndarray
+
+
+@struct.dataclass
+class RolloutCarry:
+    """What a rollout carries from one step (and one update) to the next; leading axis B."""
+
+    env_state: NavState
+    agent_state: policy.AgentState
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Sums over the episodes that ended in a segment (scalars)."""
+
+    count: jnp.ndarray
+    success: jnp.ndarray
+    spl: jnp.ndarray
+    progress: jnp.ndarray
+    steps: jnp.ndarray
+
+    @staticmethod
+    def of(state: NavState) -> "EpisodeStats":
+        done = state.done.astype(jnp.float32)
+        info = state.info
+        return EpisodeStats(
+            count=done.sum(), success=(done * info["episode/success"]).sum(), spl=(done * info["episode/spl"]).sum(),
+            progress=(done * info["episode/progress"]).sum(), steps=(done * info["episode/steps"]).sum(),
+        )
+
+
+class Actor:
+    """Static glue between the env and the agent: localisation, acting, expert steps, replay."""
+
+    def __init__(self, env: NavEnv, agent_config: AgentConfig):
+        self.env = env
+        self.cfg = agent_config
+        self.loc_net = LocalizationEncoder(base_width=agent_config.loc_base_width, out_dim=agent_config.embed_dim)
+
+    def localise(self, loc_variables, obs) -> jnp.ndarray:
+        """(B, D) F_loc embeddings of a batch of observations (frozen: no gradient)."""
+        emb = self.loc_net.apply(loc_variables, obs["rgb"], obs["depth"])
+        return jax.lax.stop_gradient(emb)
+
+    def initial_carry(self, env_params: EnvParams, key, num_envs: int) -> RolloutCarry:
+        env_state = jax.vmap(self.env.reset, in_axes=(None, 0))(env_params, jax.random.split(key, num_envs))
+        return RolloutCarry(env_state=env_state, agent_state=policy.initial_agent_state(self.cfg, num_envs))
+
+    def env_step(self, env_params: EnvParams, env_state: NavState, action) -> NavState:
+        return jax.vmap(self.env.step, in_axes=(None, 0, 0))(env_params, env_state, action)
+
+    def record(self, state: NavState, loc, action, log_prob, value, next_state: NavState) -> StepRecord:
+        ep, info = state.episode, state.info
+        return StepRecord(
+            episode=ep.episode, goal_index=ep.goal_index, step=ep.step, pose=ep.pose, loc=loc,
+            episode_start=info["episode_start"], goal_changed=info["goal_changed"], action=action,
+            log_prob=log_prob, value=value, reward=next_state.reward, done=next_state.done,
+            have_been=info["have_been"], target_score=info["target_distance_score"],
+        )
+
+    def act(self, variables, loc_variables, carry: RolloutCarry, key, greedy: bool = False, forgetting=None):
+        """One agent decision for the batch: returns (action, log_prob, value, loc, output, agent_state)."""
+        state = carry.env_state
+        k_net, k_sample = jax.random.split(key)
+        loc = self.localise(loc_variables, state.obs)
+        out, agent_state = policy.agent_step(
+            variables, carry.agent_state, state.obs, loc, state.info["episode_start"], state.info["goal_changed"],
+            self.cfg, k_net, train=False, forgetting=forgetting,
+        )
+        sampled = jax.random.categorical(k_sample, out.logits)
+        action = jnp.where(greedy, jnp.argmax(out.logits, axis=-1), sampled).astype(jnp.int32)
+        log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), action[:, None], axis=-1)[:, 0]
+        return action, log_prob, out.value, loc, out, agent_state.replace(prev_action=action)
+
+    def policy_segment(self, variables, loc_variables, env_params, carry: RolloutCarry, key, length: int):
+        """`length` policy steps. Returns (carry, records (T, B), stats, last_value (B,))."""
+
+        def body(c, k):
+            action, log_prob, value, loc, _, agent_state = self.act(variables, loc_variables, c, k)
+            next_state = self.env_step(env_params, c.env_state, action)
+            rec = self.record(c.env_state, loc, action, log_prob, value, next_state)
+            return RolloutCarry(next_state, agent_state), (rec, EpisodeStats.of(next_state))
+
+        keys = jax.random.split(key, length + 1)
+        carry, (records, stats) = jax.lax.scan(body, carry, keys[:-1])
+        _, _, last_value, _, _, _ = self.act(variables, loc_variables, carry, keys[-1])
+        return carry, records, sum_stats(stats), last_value
+
+    def expert_segment(self, loc_variables, env_params, env_state: NavState, length: int):
+        """`length` shortest-path-expert steps from `env_state` (no network). Returns (state, records, stats)."""
+        expert = jax.vmap(self.env.expert_action, in_axes=(None, 0))
+
+        def body(state, _):
+            action = expert(env_params, state)
+            loc = self.localise(loc_variables, state.obs)
+            next_state = self.env_step(env_params, state, action)
+            zeros = jnp.zeros(action.shape, jnp.float32)
+            rec = self.record(state, loc, action, zeros, zeros, next_state)
+            return next_state, (rec, EpisodeStats.of(next_state))
+
+        state, (records, stats) = jax.lax.scan(body, env_state, None, length=length)
+        return state, records, sum_stats(stats)
+
+    def replay(self, variables, env_params, start: policy.AgentState, records: StepRecord, key,
+               train: bool = True, remat: bool = True):
+        """Recomputes the agent's outputs along a stored segment (T, B) from its start state.
+
+        Observations are re-rendered from the stored poses; the memory is rebuilt from the stored
+        F_loc embeddings; previous actions come from the records. Returns PolicyOutput (T, B, ...).
+        """
+        observe = jax.vmap(self.env.observation_at, in_axes=(None, 0, 0, 0, 0))
+
+        def body(state, xs):
+            rec, k = xs
+            obs = observe(env_params, rec.episode, rec.goal_index, rec.pose, rec.step)
+            out, state = policy.agent_step(variables, state, obs, rec.loc, rec.episode_start, rec.goal_changed,
+                                           self.cfg, k, train=train)
+            return state.replace(prev_action=rec.action), out
+
+        if remat:
+            body = jax.checkpoint(body)
+        keys = jax.random.split(key, records.action.shape[0])
+        _, outputs = jax.lax.scan(body, start, (records, keys))
+        return outputs
+
+
+def sum_stats(stats: EpisodeStats) -> EpisodeStats:
+    """Sums per-step `EpisodeStats` (T,) into one."""
+    return jax.tree_util.tree_map(lambda x: x.sum(0), stats)

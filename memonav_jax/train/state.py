@@ -1,0 +1,58 @@
+"""The train state pytree and the optimisers of the stages."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a stage updates, as one pytree (what checkpoints hold, with the config).
+
+    params / batch_stats: the policy's Flax collections; opt_state: optax state of `params`;
+    loc_variables: the frozen F_loc variables; update: int32 updates done in this stage;
+    key: PRNG key.
+    """
+
+    params: dict
+    batch_stats: dict
+    opt_state: optax.OptState
+    loc_variables: dict
+    update: jnp.ndarray
+    key: jnp.ndarray
+
+    @property
+    def variables(self) -> dict:
+        return {"params": self.params, "batch_stats": self.batch_stats}
+
+
+def adam(lr: float, max_grad_norm: float, eps: float = 1e-8) -> optax.GradientTransformation:
+    """Adam behind global-norm gradient clipping."""
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr, eps=eps))
+
+
+def new_train_state(variables: dict, loc_variables: dict, optimizer: optax.GradientTransformation, key) -> TrainState:
+    """A fresh state for a stage: optimiser initialised on `variables['params']`."""
+    params = variables["params"]
+    return TrainState(
+        params=params, batch_stats=variables.get("batch_stats", {}), opt_state=optimizer.init(params),
+        loc_variables=loc_variables, update=jnp.int32(0), key=key,
+    )
+
+
+def apply_gradients(state: TrainState, grads, optimizer: optax.GradientTransformation) -> TrainState:
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    return state.replace(params=optax.apply_updates(state.params, updates), opt_state=opt_state)
+
+
+def global_norm(tree) -> jnp.ndarray:
+    return optax.global_norm(tree)
+
+
+def all_finite(tree) -> jnp.ndarray:
+    """True when every leaf of `tree` is finite (used to stop on NaN before saving)."""
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
