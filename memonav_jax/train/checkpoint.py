@@ -1,7 +1,9 @@
 """Orbax checkpoints of a run: the full train state (and rollout carry) plus JSON metadata.
 
-Layout: `RUN_DIR/checkpoints/<step>/{state, meta}` where `step` counts updates over all stages
-and `meta` holds the stage, the stage's update count and the resolved config.  Orbax writes each
+Layout: `RUN_DIR/checkpoints/<step>/{state, meta, policy}` where `step` counts updates over all
+stages, `meta` holds the stage, the stage's update count and the resolved config, and `policy`
+(BC and PPO stages) holds just the policy and F_loc variables, so evaluation and export can read
+them without rebuilding the training state.  Orbax writes each
 step to a temporary folder and renames it when complete, so an interrupted save never replaces the
 last good checkpoint.  Any failure to read is raised as `CheckpointError` with the path.
 """
@@ -30,13 +32,36 @@ class Checkpointer:
         if not create and not self.directory.is_dir():
             raise CheckpointError(f"no checkpoint directory at {self.directory}")
         options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create, enable_async_checkpointing=False)
-        self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
+        self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta", "policy"))
 
-    def save(self, step: int, tree: Any, meta: dict) -> None:
-        """Writes checkpoint `step` (blocking, atomic)."""
-        self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(tree),
-                                                         meta=ocp.args.JsonSave(meta)), force=True)
+    def save(self, step: int, tree: Any, meta: dict, policy: dict | None = None) -> None:
+        """Writes checkpoint `step` (blocking, atomic); `policy` = {'variables', 'loc_variables'}."""
+        items = dict(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
+        if policy is not None:
+            items["policy"] = ocp.args.StandardSave(policy)
+        self.manager.save(step, args=ocp.args.Composite(**items), force=True)
         self.manager.wait_until_finished()
+
+    def all_steps(self) -> list[int]:
+        return sorted(self.manager.all_steps())
+
+    def restore_policy(self, step: int | None = None) -> tuple[dict, dict, int]:
+        """(policy item, meta, step) of checkpoint `step`, default the latest that has a policy."""
+        steps = [s for s in self.all_steps() if (self.directory / str(s) / "policy").is_dir()]
+        if step is None:
+            if not steps:
+                raise CheckpointError(f"no checkpoint with a trained policy in {self.directory} "
+                                      "(only F_loc pretraining ran?)")
+            step = steps[-1]
+        elif step not in steps:
+            raise CheckpointError(f"checkpoint step {step} in {self.directory} has no policy; steps with one: {steps}")
+        meta = self.read_meta(step)
+        try:
+            restored = self.manager.restore(step, args=ocp.args.Composite(policy=ocp.args.StandardRestore()))
+        except Exception as exc:
+            raise CheckpointError(f"cannot restore the policy of checkpoint {self.directory / str(step)}: "
+                                  f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from exc
+        return restored["policy"], meta, step
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()

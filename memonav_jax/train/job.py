@@ -87,10 +87,10 @@ class Job:
         stages = list(self.cfg.run.stages)
         return stages.index(stage) < stages.index(self.resume_meta["stage"])
 
-    def save(self, stage: str, update: int, tree, completed: bool = False) -> None:
+    def save(self, stage: str, update: int, tree, completed: bool = False, policy: dict | None = None) -> None:
         meta = {"stage": stage, "stage_update": int(update), "completed": completed,
                 "config": configlib.to_dict(self.cfg)}
-        self.checkpoints.save(self.offsets[stage] + int(update), tree, meta)
+        self.checkpoints.save(self.offsets[stage] + int(update), tree, meta, policy=policy)
 
     def restore(self, stage: str, like):
         tree, meta = self.checkpoints.restore(like)
@@ -215,7 +215,8 @@ def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState,
             job.check_finite(stage, update, plain)
             bar.set_postfix(short_postfix(plain, shown + (f"{stage}/sps", "eval/success")))
         if update % cfg.run.checkpoint_every == 0 or update == total:
-            job.save(stage, update, state if carry is None else (state, carry), completed=update == total)
+            job.save(stage, update, state if carry is None else (state, carry), completed=update == total,
+                     policy={"variables": state.variables, "loc_variables": state.loc_variables})
         bar.update(1)
     bar.close()
     return state.variables, state.loc_variables
