@@ -37,3 +37,26 @@ def episode_params(env: NavEnv, bank: Scene, kind: str, count: int, seed: int) -
 def pool_seed(run_seed: int, round_index: int, purpose: int = 0) -> int:
     """Deterministic seed of pool `round_index` (so a resumed run rebuilds the same pools)."""
     return int(np.random.SeedSequence([run_seed, purpose, round_index]).generate_state(1)[0])
+
+
+def dataset_params(env: NavEnv, path: str, num_boxes: int):
+    """(episodes, env params) of a JSON episode dataset, its scenes generated (or read from cache).
+
+    Raises `episodes.EpisodeError` naming the bad episode when the file does not validate.
+    """
+    from memonav_jax.env import scenes
+
+    cache: dict[int, Scene] = {}
+
+    def lookup(scene_id: int):
+        if scene_id < 0:
+            return None
+        if scene_id not in cache:
+            cache[scene_id] = scenes.generate_scene(scene_id, num_boxes)
+        return cache[scene_id]
+
+    eps = episodes.load_dataset(path, lookup)
+    ids = sorted({e.scene_id for e in eps})
+    bank = jax.tree_util.tree_map(np.asarray, stack_scenes([cache[i] for i in ids]))
+    pool = episodes.build_pool(eps, {sid: k for k, sid in enumerate(ids)}, bank, max(len(e.goals) for e in eps))
+    return eps, build_params(env, bank, pool)
