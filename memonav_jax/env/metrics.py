@@ -1,0 +1,377 @@
+"""The paper's navigation metrics, per episode and summarised with 95 % confidence intervals.
+
+Per episode, with K goals (MemoNav CVPR 2024, "Evaluation Metrics"; REFERENCE.md §11):
+
+  p   path length walked: the sum of the agent's per-step Euclidean displacements.
+  l   shortest path through all goals in order: the sum of the geodesic legs
+      start→g1, g1→g2, …, g(K-1)→gK.
+  SR  1 when every goal was reached, else 0 (1-goal: habitat ``Success``).
+  SPL SR · l / max(p, l)                      (habitat SPL; the 1-goal metric)
+  PR  goals reached / K                       (the paper's progress; equals SR when K = 1)
+  PPL PR · l / max(p, l)                      (the paper's definition, from MultiON)
+  reference_ppl  PR · d1 / max(p, d1), d1 = the first leg only.  This is what the reference
+      code logs as "spl" on multi-goal runs (habitat SPL reads the goal distance at reset, when
+      the goal index is 0).  It is a different number from PPL and is reported under its own name.
+
+A ratio l / max(p, l) that is 0/0 or ∞/∞ counts as 0 (habitat counts a NaN SPL as 0).  For
+K = 1, SPL = PPL = reference_ppl and SR = PR.
+
+Host side: `EpisodeRecord` (one finished episode) → `summarise` (means, CIs) → `markdown_table`.
+Jittable: the per-episode formulas accept numpy or jax arrays (jax in → jax out), and
+`EvalTally` / `tally_step` accumulate path length, steps and goals reached inside a jitted,
+vmapped evaluation loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import statistics
+from collections.abc import Mapping, Sequence
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+PER_EPISODE_KEYS = ("sr", "spl", "pr", "ppl", "reference_ppl", "steps", "path_length",
+                    "shortest_path", "goals_reached")
+DEFAULT_COLUMNS = (("SR / PR", "pr"), ("SPL / PPL", "ppl"))
+PERCENT_KEYS = frozenset({"sr", "spl", "pr", "ppl", "reference_ppl"})
+
+
+# ----------------------------------------------------------------------------- settings
+
+
+@dataclasses.dataclass(frozen=True)
+class SummaryConfig:
+    """How `summarise` computes confidence intervals.
+
+    ci_method: "normal" (mean ± z·std/√n, std with ddof 1) or "bootstrap" (percentile interval
+      of the means of ``bootstrap_samples`` resamples drawn with ``seed``).
+    confidence: two-sided level; 0.95 gives z = 1.95996.
+    """
+
+    ci_method: Literal["normal", "bootstrap"] = "normal"
+    confidence: float = 0.95
+    bootstrap_samples: int = 1000
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.ci_method not in ("normal", "bootstrap"):
+            raise ValueError(f"ci_method must be 'normal' or 'bootstrap', got {self.ci_method!r}")
+        if not 0.0 < self.confidence < 1.0:
+            raise ValueError(f"confidence must lie in (0, 1), e.g. 0.95; got {self.confidence}")
+        if self.bootstrap_samples < 1:
+            raise ValueError(f"bootstrap_samples must be at least 1, got {self.bootstrap_samples}")
+
+
+def default_summary_config() -> SummaryConfig:
+    """Normal-approximation 95 % intervals."""
+    return SummaryConfig()
+
+
+# ----------------------------------------------------------------------------- episode inputs
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeRecord:
+    """One finished episode (host side).
+
+    num_goals: K ≥ 1.
+    goals_reached: 0..K, goals reached in order.
+    path_length: p in metres (sum of per-step Euclidean displacements).
+    leg_lengths: K geodesic distances in metres: start→g1, g1→g2, ...
+    steps: actions taken.
+    dataset: name of the episode set (e.g. "1-goal hard"), used by `summarise_by_dataset`.
+    success: optional flag; derived as goals_reached == num_goals when left None, and checked
+      against that when given.
+    """
+
+    num_goals: int
+    goals_reached: int
+    path_length: float
+    leg_lengths: tuple[float, ...]
+    steps: int = 0
+    dataset: str = ""
+    success: bool | None = None
+
+    def __post_init__(self):
+        _check_record(self)
+        object.__setattr__(self, "leg_lengths", tuple(float(x) for x in self.leg_lengths))
+        object.__setattr__(self, "success", self.goals_reached == self.num_goals)
+
+
+def _check_record(record: EpisodeRecord) -> None:
+    k, reached = record.num_goals, record.goals_reached
+    if k < 1:
+        raise ValueError(f"num_goals must be at least 1, got {k}")
+    if not 0 <= reached <= k:
+        raise ValueError(f"goals_reached must lie in 0..num_goals={k}, got {reached}")
+    if len(record.leg_lengths) != k:
+        raise ValueError(f"leg_lengths needs one geodesic distance per goal ({k}), "
+                         f"got {len(record.leg_lengths)}")
+    if any(not leg >= 0 for leg in record.leg_lengths):
+        raise ValueError(f"leg_lengths must be non-negative (not NaN), got {record.leg_lengths}")
+    if not (math.isfinite(record.path_length) and record.path_length >= 0):
+        raise ValueError(f"path_length must be finite and non-negative, got {record.path_length}")
+    if record.steps < 0:
+        raise ValueError(f"steps must be non-negative, got {record.steps}")
+    if record.success is not None and bool(record.success) != (reached == k):
+        raise ValueError(f"success={record.success} contradicts goals_reached={reached} of {k}")
+
+
+@struct.dataclass
+class EpisodeBatch:
+    """E episodes as arrays (numpy or jax); legs zero-padded to the largest goal count G.
+
+    num_goals:     (E,) int.
+    goals_reached: (E,) int.
+    path_length:   (E,) float, metres.
+    leg_lengths:   (E, G) float, metres; entries at index ≥ num_goals are ignored.
+    steps:         (E,) int.
+    """
+
+    num_goals: np.ndarray
+    goals_reached: np.ndarray
+    path_length: np.ndarray
+    leg_lengths: np.ndarray
+    steps: np.ndarray
+
+
+def batch_from_records(records: Sequence[EpisodeRecord]) -> EpisodeBatch:
+    """Stacks host records into a float64 numpy `EpisodeBatch` of E = len(records)."""
+    if len(records) == 0:
+        raise ValueError("no episode records given; evaluate at least one episode")
+    if not all(isinstance(r, EpisodeRecord) for r in records):
+        raise ValueError("records must all be EpisodeRecord instances")
+    width = max(r.num_goals for r in records)
+    legs = np.zeros((len(records), width), np.float64)
+    for row, record in enumerate(records):
+        legs[row, : record.num_goals] = record.leg_lengths
+    return EpisodeBatch(
+        num_goals=np.array([r.num_goals for r in records], np.int64),
+        goals_reached=np.array([r.goals_reached for r in records], np.int64),
+        path_length=np.array([r.path_length for r in records], np.float64),
+        leg_lengths=legs,
+        steps=np.array([r.steps for r in records], np.int64),
+    )
+
+
+# ----------------------------------------------------------------------------- formulas
+
+
+def _xp(*arrays):
+    """jax.numpy when any input is a jax array (or tracer), else numpy."""
+    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+
+
+def path_efficiency(shortest, path):
+    """l / max(p, l) per episode, 0 where that is 0/0 or ∞/∞.  (E,), (E,) → (E,)."""
+    xp = _xp(shortest, path)
+    shortest, path = xp.asarray(shortest), xp.asarray(path)
+    denominator = xp.maximum(path, shortest)
+    positive = denominator > 0
+    with np.errstate(invalid="ignore"):  # ∞/∞ in numpy; set to 0 below
+        ratio = xp.where(positive, shortest / xp.where(positive, denominator, 1.0), 0.0)
+    return xp.where(xp.isnan(ratio), 0.0, ratio)
+
+
+def spl(success, shortest, path):
+    """Success weighted by path length (habitat): success · l / max(p, l).  (E,) each → (E,)."""
+    efficiency = path_efficiency(shortest, path)
+    return _xp(success, efficiency).asarray(success).astype(efficiency.dtype) * efficiency
+
+
+def progress(goals_reached, num_goals):
+    """PR per episode: goals reached / number of goals.  (E,), (E,) → (E,) float."""
+    xp = _xp(goals_reached, num_goals)
+    return xp.asarray(goals_reached) / xp.asarray(num_goals)
+
+
+def shortest_path_through_goals(leg_lengths, num_goals):
+    """l = sum of the first num_goals legs.  (E, G), (E,) → (E,)."""
+    xp = _xp(leg_lengths, num_goals)
+    legs = xp.asarray(leg_lengths)
+    used = xp.arange(legs.shape[-1]) < xp.asarray(num_goals)[..., None]
+    return xp.where(used, legs, 0.0).sum(axis=-1)
+
+
+def ppl(progress_value, leg_lengths, num_goals, path):
+    """The paper's PPL per episode: PR · l / max(p, l), l = all legs.  (E,), (E, G), (E,), (E,) → (E,)."""
+    shortest = shortest_path_through_goals(leg_lengths, num_goals)
+    return progress_value * path_efficiency(shortest, path)
+
+
+def reference_ppl(progress_value, first_leg, path):
+    """The reference code's multi-goal "spl": PR · d1 / max(p, d1), d1 = start→first goal.
+
+    Not the paper's PPL (see the module docstring).  (E,), (E,), (E,) → (E,).
+    """
+    return progress_value * path_efficiency(first_leg, path)
+
+
+def episode_metrics(batch: EpisodeBatch) -> dict:
+    """Per-episode metrics {key: (E,) array} for every key in PER_EPISODE_KEYS."""
+    xp = _xp(batch.num_goals, batch.leg_lengths, batch.path_length)
+    pr = progress(batch.goals_reached, batch.num_goals)
+    success = xp.asarray(batch.goals_reached) == xp.asarray(batch.num_goals)
+    shortest = shortest_path_through_goals(batch.leg_lengths, batch.num_goals)
+    return dict(
+        sr=success.astype(pr.dtype),
+        spl=spl(success, shortest, batch.path_length),
+        pr=pr,
+        ppl=ppl(pr, batch.leg_lengths, batch.num_goals, batch.path_length),
+        reference_ppl=reference_ppl(pr, xp.asarray(batch.leg_lengths)[..., 0], batch.path_length),
+        steps=xp.asarray(batch.steps),
+        path_length=xp.asarray(batch.path_length),
+        shortest_path=shortest,
+        goals_reached=xp.asarray(batch.goals_reached),
+    )
+
+
+# ----------------------------------------------------------------------------- jitted tally
+
+
+@struct.dataclass
+class EvalTally:
+    """Running per-env totals of an evaluation episode (E envs).
+
+    path_length:   (E,) float32, metres walked while the episode was running.
+    steps:         (E,) int32, actions taken while running.
+    goals_reached: (E,) int32.
+    finished:      (E,) bool, the episode has ended; later steps add nothing.
+    """
+
+    path_length: jax.Array
+    steps: jax.Array
+    goals_reached: jax.Array
+    finished: jax.Array
+
+
+def init_tally(num_envs: int) -> EvalTally:
+    """Zero totals for ``num_envs`` envs."""
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+    zeros = jnp.zeros((num_envs,), jnp.int32)
+    return EvalTally(jnp.zeros((num_envs,), jnp.float32), zeros, zeros, jnp.zeros((num_envs,), bool))
+
+
+def tally_step(tally: EvalTally, prev_xy, xy, goal_reached, episode_done) -> EvalTally:
+    """Adds one step: (E, 2) positions before/after, (E,) bool goal reached, (E,) bool done.
+
+    Envs whose episode had already finished are left unchanged (no auto-reset is counted).
+    """
+    running = ~tally.finished
+    step_length = jnp.linalg.norm(jnp.asarray(xy) - jnp.asarray(prev_xy), axis=-1)
+    return EvalTally(
+        path_length=tally.path_length + jnp.where(running, step_length, 0.0),
+        steps=tally.steps + running.astype(jnp.int32),
+        goals_reached=tally.goals_reached + (running & goal_reached).astype(jnp.int32),
+        finished=tally.finished | (running & episode_done),
+    )
+
+
+def batch_from_tally(tally: EvalTally, num_goals, leg_lengths) -> EpisodeBatch:
+    """An `EpisodeBatch` from final totals: (E,) goal counts and (E, G) padded legs."""
+    return EpisodeBatch(num_goals=jnp.asarray(num_goals), goals_reached=tally.goals_reached,
+                        path_length=tally.path_length, leg_lengths=jnp.asarray(leg_lengths),
+                        steps=tally.steps)
+
+
+def records_from_batch(batch: EpisodeBatch, dataset: str = "") -> list[EpisodeRecord]:
+    """Host records (validated) from an `EpisodeBatch` of E episodes."""
+    host = jax.tree.map(np.asarray, batch)
+    return [EpisodeRecord(num_goals=int(k), goals_reached=int(r), path_length=float(p),
+                          leg_lengths=tuple(legs[: int(k)]), steps=int(s), dataset=dataset)
+            for k, r, p, legs, s in zip(host.num_goals, host.goals_reached, host.path_length,
+                                        host.leg_lengths, host.steps)]
+
+
+# ----------------------------------------------------------------------------- summaries
+
+
+def mean_interval(values, config: SummaryConfig = SummaryConfig()) -> tuple[float, float, float]:
+    """(mean, low, high) of a (n,) sample; the interval is NaN for n < 2 under "normal"."""
+    values = np.asarray(values, np.float64)
+    if values.ndim != 1 or values.size == 0:
+        raise ValueError(f"values must be a non-empty 1-D array, got shape {values.shape}")
+    mean = float(values.mean())
+    if config.ci_method == "bootstrap":
+        return (mean, *_bootstrap_interval(values, config))
+    if values.size < 2:
+        return mean, math.nan, math.nan
+    z = statistics.NormalDist().inv_cdf(0.5 + config.confidence / 2)
+    half = z * float(values.std(ddof=1)) / math.sqrt(values.size)
+    return mean, mean - half, mean + half
+
+
+def _bootstrap_interval(values: np.ndarray, config: SummaryConfig) -> tuple[float, float]:
+    rng = np.random.default_rng(config.seed)
+    picks = rng.integers(0, values.size, size=(config.bootstrap_samples, values.size))
+    means = values[picks].mean(axis=1)
+    tail = 100 * (1 - config.confidence) / 2
+    low, high = np.percentile(means, [tail, 100 - tail])
+    return float(low), float(high)
+
+
+def summarise(records: Sequence[EpisodeRecord] | EpisodeBatch,
+              config: SummaryConfig = SummaryConfig()) -> dict:
+    """Means and confidence intervals over E episodes (records, or an `EpisodeBatch`, which is
+    validated episode by episode).
+
+    Returns {"episodes": E, key: mean, key + "_lo": low, key + "_hi": high} for every key in
+    PER_EPISODE_KEYS (rates in [0, 1], steps, metres).
+    """
+    if not isinstance(config, SummaryConfig):
+        raise ValueError(f"config must be a SummaryConfig, got {type(config).__name__}")
+    if isinstance(records, EpisodeBatch):
+        records = records_from_batch(records)
+    per_episode = episode_metrics(batch_from_records(records))
+    summary: dict = {"episodes": int(per_episode["sr"].shape[0])}
+    for key in PER_EPISODE_KEYS:
+        mean, low, high = mean_interval(per_episode[key], config)
+        summary.update({key: mean, f"{key}_lo": low, f"{key}_hi": high})
+    return summary
+
+
+def summarise_by_dataset(records: Sequence[EpisodeRecord],
+                         config: SummaryConfig = SummaryConfig()) -> dict[str, dict]:
+    """{dataset name: `summarise` of its records}, in order of first appearance."""
+    groups: dict[str, list[EpisodeRecord]] = {}
+    for record in records:
+        groups.setdefault(record.dataset, []).append(record)
+    if not groups:
+        raise ValueError("no episode records given; evaluate at least one episode")
+    return {name: summarise(group, config) for name, group in groups.items()}
+
+
+def markdown_table(rows: Mapping[str, Mapping], columns: Sequence[tuple[str, str]] = DEFAULT_COLUMNS,
+                   percent: bool = True, digits: int = 1) -> str:
+    """A Markdown table: one row per dataset (name → `summarise` dict), cells "mean ± half-CI".
+
+    columns: (header, summary key) pairs; the default SR / PR and SPL / PPL columns hold SR and
+      SPL on 1-goal rows and PR and PPL on multi-goal rows (they coincide for one goal).
+    percent: rates (sr, spl, pr, ppl, reference_ppl) ×100, as the paper reports them.
+    """
+    if not rows:
+        raise ValueError("rows is empty; pass {dataset name: summarise(...)}")
+    header = ["Dataset", "Episodes", *(title for title, _ in columns)]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for name, summary in rows.items():
+        missing = [key for _, key in columns if key not in summary]
+        if missing:
+            raise ValueError(f"row {name!r} has no {missing}; rows must come from summarise()")
+        cells = [_cell(summary, key, percent, digits) for _, key in columns]
+        lines.append("| " + " | ".join([name, str(summary.get("episodes", "")), *cells]) + " |")
+    return "\n".join(lines)
+
+
+def _cell(summary: Mapping, key: str, percent: bool, digits: int) -> str:
+    scale = 100.0 if percent and key in PERCENT_KEYS else 1.0
+    mean = scale * summary[key]
+    low, high = summary.get(f"{key}_lo", math.nan), summary.get(f"{key}_hi", math.nan)
+    if math.isnan(low) or math.isnan(high):
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {scale * (high - low) / 2:.{digits}f}"

@@ -1,0 +1,231 @@
+"""Tests of memonav_jax.env.metrics on hand-computed episodes (arithmetic in the comments)."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from memonav_jax.env.metrics import (
+    EpisodeRecord,
+    SummaryConfig,
+    batch_from_records,
+    batch_from_tally,
+    episode_metrics,
+    init_tally,
+    markdown_table,
+    mean_interval,
+    records_from_batch,
+    summarise,
+    summarise_by_dataset,
+    tally_step,
+)
+
+Z95 = 1.959964  # two-sided 95 % normal quantile
+
+
+def rec(num_goals, reached, path, legs, steps=0, dataset=""):
+    return EpisodeRecord(num_goals, reached, path, tuple(legs), steps=steps, dataset=dataset)
+
+
+# name: (record, expected sr, spl, pr, ppl, reference_ppl)
+HAND_EPISODES = {
+    # 1 goal reached, l = 4, p = 5: SPL = PPL = ref = 4 / max(5, 4) = 0.8
+    "1g_success": (rec(1, 1, 5.0, [4.0], steps=30), 1, 0.8, 1, 0.8, 0.8),
+    # 1 goal missed: everything weighted by success/progress 0 is 0
+    "1g_failure": (rec(1, 0, 2.0, [3.0], steps=500), 0, 0.0, 0, 0.0, 0.0),
+    # p = 1.5 < l = 2 (noise can shorten a walk): 2 / max(1.5, 2) = 1
+    "1g_short_walk": (rec(1, 1, 1.5, [2.0], steps=6), 1, 1.0, 1, 1.0, 1.0),
+    # start on the goal, no move: 0 / max(0, 0) is NaN, counted as 0 (habitat)
+    "1g_zero_zero": (rec(1, 1, 0.0, [0.0], steps=1), 1, 0.0, 1, 0.0, 0.0),
+    # 3 goals, 2 reached, legs 2 + 3 + 1 = 6, p = 8: PR = 2/3, PPL = 2/3 · 6/8 = 0.5,
+    # ref = 2/3 · 2 / max(8, 2) = 1/6; not all reached so SR = SPL = 0
+    "3g_partial": (rec(3, 2, 8.0, [2.0, 3.0, 1.0]), 0, 0.0, 2 / 3, 0.5, 1 / 6),
+    # 2 goals both reached, l = 3 + 4 = 7, p = 10.5: PPL = SPL = 7 / 10.5 = 2/3, ref = 3 / 10.5 = 2/7
+    "2g_success": (rec(2, 2, 10.5, [3.0, 4.0]), 1, 2 / 3, 1, 2 / 3, 2 / 7),
+    # 4 goals, optimal walk p = l = 1+2+3+4 = 10: PPL = 1, ref = 1 / max(10, 1) = 0.1
+    "4g_optimal": (rec(4, 4, 10.0, [1.0, 2.0, 3.0, 4.0]), 1, 1.0, 1, 1.0, 0.1),
+    # unreachable second leg: l = ∞, ∞/∞ counts 0; ref = 1/2 · 1 / max(3, 1) = 1/6
+    "2g_unreachable": (rec(2, 1, 3.0, [1.0, math.inf]), 0, 0.0, 0.5, 0.0, 1 / 6),
+}
+
+
+@pytest.fixture(scope="module")
+def hand_batch():
+    return batch_from_records([r for r, *_ in HAND_EPISODES.values()])
+
+
+def expected_column(index):
+    return np.array([row[index] for row in HAND_EPISODES.values()], np.float64)
+
+
+@pytest.mark.parametrize("key, index", [("sr", 1), ("spl", 2), ("pr", 3), ("ppl", 4),
+                                        ("reference_ppl", 5)])
+def test_hand_computed_episode_metrics(hand_batch, key, index):
+    np.testing.assert_allclose(episode_metrics(hand_batch)[key], expected_column(index), atol=1e-12)
+
+
+def test_padding_legs_are_ignored(hand_batch):
+    # the batch pads legs to 4 columns; l per episode: 4, 3, 2, 0, 6, 7, 10, ∞
+    shortest = episode_metrics(hand_batch)["shortest_path"]
+    np.testing.assert_array_equal(shortest, [4, 3, 2, 0, 6, 7, 10, math.inf])
+    assert hand_batch.leg_lengths.shape == (8, 4)
+
+
+def reference_scores(record):
+    """Plain-Python per-episode formulas, one episode at a time."""
+    def weighted(weight, shortest, path):
+        denominator = max(path, shortest)
+        ratio = shortest / denominator if denominator > 0 else 0.0
+        return weight * (0.0 if math.isnan(ratio) else ratio)
+
+    pr = record.goals_reached / record.num_goals
+    success = float(record.goals_reached == record.num_goals)
+    total = sum(record.leg_lengths)
+    return dict(sr=success, spl=weighted(success, total, record.path_length), pr=pr,
+                ppl=weighted(pr, total, record.path_length),
+                reference_ppl=weighted(pr, record.leg_lengths[0], record.path_length))
+
+
+@pytest.fixture(scope="module")
+def random_records():
+    rng = np.random.default_rng(7)
+    records = []
+    for _ in range(60):
+        k = int(rng.integers(1, 5))
+        records.append(rec(k, int(rng.integers(0, k + 1)), float(rng.uniform(0, 30)),
+                           rng.uniform(0.5, 9, size=k), steps=int(rng.integers(1, 501))))
+    return records
+
+
+def test_vectorised_metrics_match_per_episode_reference(random_records):
+    got = episode_metrics(batch_from_records(random_records))
+    for key in ("sr", "spl", "pr", "ppl", "reference_ppl"):
+        want = [reference_scores(r)[key] for r in random_records]
+        np.testing.assert_allclose(got[key], want, rtol=1e-12, err_msg=key)
+
+
+def test_one_goal_scores_coincide(random_records):
+    ones = [r for r in random_records if r.num_goals == 1]
+    got = episode_metrics(batch_from_records(ones))
+    np.testing.assert_array_equal(got["sr"], got["pr"])
+    np.testing.assert_allclose(got["spl"], got["ppl"])
+    np.testing.assert_allclose(got["spl"], got["reference_ppl"])
+
+
+def test_jitted_metrics_match_numpy(hand_batch):
+    device_batch = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32 if x.dtype.kind == "f"
+                                                      else jnp.int32), hand_batch)
+    jitted = jax.jit(episode_metrics)(device_batch)
+    host = episode_metrics(hand_batch)
+    assert isinstance(jitted["ppl"], jax.Array)
+    for key in ("sr", "spl", "pr", "ppl", "reference_ppl"):
+        np.testing.assert_allclose(np.asarray(jitted[key]), host[key], atol=1e-6, err_msg=key)
+
+
+def test_tally_step_accumulates_until_done():
+    # env 0: (0,0)→(3,4) walks 5 m, then STOP on its goal (done) at step 2; step 3's jump to
+    #        (10,10) (an auto-reset) must not count → p = 5, steps 2, 1 goal.
+    # env 1: (0,0)→(1,0)→(1,1)→(1,2): 1 m a step, never done → p = 3, steps 3, 0 goals.
+    xy = jnp.array([[[0, 0], [0, 0]], [[3, 4], [1, 0]], [[3, 4], [1, 1]], [[10, 10], [1, 2]]],
+                   jnp.float32)
+    reached = jnp.array([[False, False], [True, False], [False, False]])
+    done = jnp.array([[False, False], [True, False], [True, False]])
+
+    @jax.jit
+    def run(xy, reached, done):
+        def body(tally, step):
+            prev, now, hit, end = step
+            return tally_step(tally, prev, now, hit, end), None
+        return jax.lax.scan(body, init_tally(2), (xy[:-1], xy[1:], reached, done))[0]
+
+    tally = run(xy, reached, done)
+    np.testing.assert_allclose(tally.path_length, [5.0, 3.0])
+    np.testing.assert_array_equal(tally.steps, [2, 3])
+    np.testing.assert_array_equal(tally.goals_reached, [1, 0])
+    np.testing.assert_array_equal(tally.finished, [True, False])
+    records = records_from_batch(batch_from_tally(tally, [1, 1], [[4.0], [2.0]]), dataset="t")
+    # env 0: SPL = 4 / max(5, 4) = 0.8; env 1 failed
+    assert records[0] == rec(1, 1, 5.0, [4.0], steps=2, dataset="t")
+    np.testing.assert_allclose(episode_metrics(batch_from_records(records))["spl"], [0.8, 0.0])
+
+
+def test_summarise_normal_interval_by_hand():
+    records = [HAND_EPISODES[n][0] for n in ("1g_success", "1g_failure", "1g_short_walk",
+                                             "1g_zero_zero")]
+    summary = summarise(records)
+    assert summary["episodes"] == 4
+    # SR values 1, 0, 1, 1: mean 0.75, sample std = sqrt((3·0.0625 + 0.5625) / 3) = 0.5,
+    # half-width = 1.96 · 0.5 / √4 = 0.49
+    assert summary["sr"] == pytest.approx(0.75)
+    assert summary["sr_hi"] - summary["sr"] == pytest.approx(Z95 * 0.25, rel=1e-6)
+    assert summary["sr"] - summary["sr_lo"] == pytest.approx(Z95 * 0.25, rel=1e-6)
+    # SPL values 0.8, 0, 1, 0: mean 0.45; deviations .35, -.45, .55, -.45, squares sum 0.83,
+    # std = sqrt(0.83 / 3) = 0.525991, half = 1.96 · 0.525991 / 2 = 0.515467
+    assert summary["spl"] == pytest.approx(0.45)
+    assert summary["spl_hi"] - summary["spl"] == pytest.approx(Z95 * math.sqrt(0.83 / 3) / 2)
+    # steps 30, 500, 6, 1: mean 134.25
+    assert summary["steps"] == pytest.approx(134.25)
+
+
+def test_single_episode_has_no_normal_interval():
+    mean, low, high = mean_interval([0.7])
+    assert mean == 0.7 and math.isnan(low) and math.isnan(high)
+
+
+def test_bootstrap_is_seeded_and_close_to_normal_for_large_samples():
+    values = (np.random.default_rng(3).uniform(size=2000) < 0.6).astype(float)
+    cfg = SummaryConfig(ci_method="bootstrap", bootstrap_samples=2000, seed=1)
+    mean, low, high = mean_interval(values, cfg)
+    assert (low, high) == mean_interval(values, cfg)[1:]
+    assert (low, high) != mean_interval(values, SummaryConfig("bootstrap", 0.95, 2000, seed=2))[1:]
+    _, normal_low, normal_high = mean_interval(values)
+    assert low < mean < high
+    assert (high - low) == pytest.approx(normal_high - normal_low, rel=0.1)
+    assert mean_interval(np.full(5, 0.3), cfg)[1:] == pytest.approx((0.3, 0.3))
+
+
+def test_summarise_by_dataset_and_markdown_table():
+    records = [rec(1, 1, 5.0, [4.0], dataset="1-goal hard"),
+               rec(1, 0, 2.0, [3.0], dataset="1-goal hard"),
+               rec(2, 1, 8.0, [2.0, 2.0], dataset="2-goal")]
+    rows = summarise_by_dataset(records)
+    assert list(rows) == ["1-goal hard", "2-goal"]
+    # 1-goal hard: SR 1, 0 → 50.0 ± 1.96 · 0.7071 / √2 · 100 = 98.0; SPL 0.8, 0 → 40.0 ± 78.4
+    # 2-goal (one episode, no interval): PR 1/2 = 50.0; PPL 1/2 · 4 / 8 = 25.0
+    assert markdown_table(rows) == "\n".join([
+        "| Dataset | Episodes | SR / PR | SPL / PPL |",
+        "|---|---|---|---|",
+        "| 1-goal hard | 2 | 50.0 ± 98.0 | 40.0 ± 78.4 |",
+        "| 2-goal | 1 | 50.0 | 25.0 |",
+    ])
+    # reference PPL of the 2-goal row: 1/2 · 2 / max(8, 2) = 0.125; steps are not scaled
+    table = markdown_table({"2-goal": rows["2-goal"]}, columns=[("ref PPL", "reference_ppl"),
+                                                                ("Steps", "steps")], digits=2)
+    assert table.splitlines()[-1] == "| 2-goal | 1 | 12.50 | 0.00 |"
+    with pytest.raises(ValueError, match="rows must come from summarise"):
+        markdown_table({"x": {"episodes": 1}})
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(num_goals=0, goals_reached=0, path_length=1.0, leg_lengths=()), "num_goals"),
+    (dict(num_goals=2, goals_reached=3, path_length=1.0, leg_lengths=(1, 1)), "goals_reached"),
+    (dict(num_goals=2, goals_reached=1, path_length=1.0, leg_lengths=(1,)), "one geodesic"),
+    (dict(num_goals=1, goals_reached=1, path_length=1.0, leg_lengths=(-1,)), "non-negative"),
+    (dict(num_goals=1, goals_reached=1, path_length=math.nan, leg_lengths=(1,)), "path_length"),
+    (dict(num_goals=1, goals_reached=1, path_length=1.0, leg_lengths=(1,), steps=-1), "steps"),
+    (dict(num_goals=2, goals_reached=1, path_length=1.0, leg_lengths=(1, 1), success=True),
+     "contradicts"),
+])
+def test_invalid_records_are_rejected(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        EpisodeRecord(**kwargs)
+
+
+def test_success_flag_is_derived_and_bad_inputs_rejected():
+    assert rec(2, 2, 1.0, [1, 1]).success is True and rec(2, 1, 1.0, [1, 1]).success is False
+    with pytest.raises(ValueError, match="no episode records"):
+        summarise([])
+    with pytest.raises(ValueError, match="ci_method"):
+        SummaryConfig(ci_method="exact")
