@@ -82,3 +82,15 @@ def replicate(tree, mesh: Mesh):
 def shardings_like(tree):
     """The sharding of every leaf of a placed tree (for `jax.jit(out_shardings=...)`)."""
     return jax.tree_util.tree_map(lambda x: x.sharding, tree)
+
+
+def constrain_envs(tree, mesh: Mesh | None):
+    """Inside jit: pins leaves with a leading env axis to the `data` sharding (no-op without a mesh)."""
+    if mesh is None:
+        return tree
+
+    def pin(x):
+        spec = PartitionSpec(AXIS) if x.ndim else PartitionSpec()
+        return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
+
+    return jax.tree_util.tree_map(pin, tree)

@@ -42,8 +42,8 @@ def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig, env_params: 
 def bc_update(actor: Actor, cfg: BCConfig, env_params: EnvParams, state: TrainState):
     """One BC update on `cfg.num_envs` fresh expert clips. Returns (state, metrics)."""
     key, k_reset, k_loss = jax.random.split(state.key, 3)
-    env_state = jax.vmap(actor.env.reset, in_axes=(None, 0))(env_params, jax.random.split(k_reset, cfg.num_envs))
-    start = policy.initial_agent_state(actor.cfg, cfg.num_envs)
+    env_state = actor.reset(env_params, k_reset, cfg.num_envs)
+    start = actor.shard(policy.initial_agent_state(actor.cfg, cfg.num_envs))
     _, records, stats = actor.expert_segment(state.loc_variables, env_params, env_state, cfg.clip_len)
     grads, parts = jax.grad(bc_loss, has_aux=True)(state.params, state, actor, cfg, env_params, start, records, k_loss)
     parts["grad_norm"] = optax.global_norm(grads)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from memonav_jax import configlib
+from memonav_jax import configlib, parallel
 from memonav_jax.agent import policy
 from memonav_jax.config import Config
 from memonav_jax.evaluation import evaluate_pool
@@ -48,7 +48,14 @@ class Job:
         self.resume_meta = self._resume_meta() if resume else None
         configlib.save_yaml(cfg, self.run_dir / "config.yaml")
         self.env = world.make_env(cfg)
-        self.actor = Actor(self.env, cfg.agent)
+        try:
+            self.mesh = parallel.make_mesh(cfg.run.devices)
+            for stage, num_envs in (("bc", cfg.bc.num_envs), ("ppo", cfg.ppo.num_envs)):
+                if stage in cfg.run.stages:
+                    parallel.check_divisible(num_envs, self.mesh, f"{stage}.num_envs")
+        except ValueError as exc:
+            raise configlib.ConfigError(str(exc)) from None
+        self.actor = Actor(self.env, cfg.agent, mesh=self.mesh if self.mesh.size > 1 else None)
         self.train_bank = world.scene_bank(cfg, "train")
         self.val_bank = world.scene_bank(cfg, "val")
         self.logger = RunLogger(self.run_dir, tensorboard=tensorboard)
@@ -176,7 +183,7 @@ def run_ppo(job: Job, variables, loc_variables):
     cfg, pcfg = job.cfg, job.cfg.ppo
     state = new_train_state(variables, loc_variables, ppo.ppo_optimizer(pcfg), jax.random.fold_in(job.key, 3))
     params0 = job.params_for(0, 3, job.train_bank, cfg.pool.kind, cfg.pool.size)
-    carry = job.actor.initial_carry(params0, jax.random.fold_in(job.key, 4), pcfg.num_envs)
+    carry = jax.jit(job.actor.initial_carry, static_argnums=2)(params0, jax.random.fold_in(job.key, 4), pcfg.num_envs)
     start = 0
     if job.resume_for("ppo"):
         (state, carry), start = job.restore("ppo", (state, carry))

@@ -61,7 +61,7 @@ def ppo_update(actor: Actor, cfg: PPOConfig, env_params: EnvParams, state: Train
     state, parts = jax.lax.scan(epoch, state, jax.random.split(k_epochs, cfg.epochs))
     metrics = {f"train/{k}": v.mean() for k, v in parts.items()}
     metrics.update(episode_metrics(stats, records))
-    return state.replace(update=state.update + 1, key=key), carry, metrics
+    return state.replace(update=state.update + 1, key=key), actor.shard(carry), metrics
 
 
 def episode_metrics(stats, records) -> dict:

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from memonav_jax import parallel
 from memonav_jax.agent import policy
 from memonav_jax.agent.agent_config import AgentConfig
 from memonav_jax.agent.encoders import LocalizationEncoder
@@ -74,9 +75,10 @@ class EpisodeStats:
 class Actor:
     """Static glue between the env and the agent: localisation, acting, expert steps, replay."""
 
-    def __init__(self, env: NavEnv, agent_config: AgentConfig):
+    def __init__(self, env: NavEnv, agent_config: AgentConfig, mesh=None):
         self.env = env
         self.cfg = agent_config
+        self.mesh = mesh  # a `data` mesh: env-batched arrays made inside jit are pinned to it
         self.loc_net = LocalizationEncoder(base_width=agent_config.loc_base_width, out_dim=agent_config.embed_dim)
 
     def localise(self, loc_variables, obs) -> jnp.ndarray:
@@ -84,9 +86,17 @@ class Actor:
         emb = self.loc_net.apply(loc_variables, obs["rgb"], obs["depth"])
         return jax.lax.stop_gradient(emb)
 
+    def shard(self, tree):
+        """Pins env-batched arrays to the mesh's `data` axis (identity without a mesh)."""
+        return parallel.constrain_envs(tree, self.mesh)
+
+    def reset(self, env_params: EnvParams, key, num_envs: int) -> NavState:
+        """`num_envs` fresh envs on random pool episodes."""
+        return self.shard(jax.vmap(self.env.reset, in_axes=(None, 0))(env_params, jax.random.split(key, num_envs)))
+
     def initial_carry(self, env_params: EnvParams, key, num_envs: int) -> RolloutCarry:
-        env_state = jax.vmap(self.env.reset, in_axes=(None, 0))(env_params, jax.random.split(key, num_envs))
-        return RolloutCarry(env_state=env_state, agent_state=policy.initial_agent_state(self.cfg, num_envs))
+        agent_state = self.shard(policy.initial_agent_state(self.cfg, num_envs))
+        return RolloutCarry(env_state=self.reset(env_params, key, num_envs), agent_state=agent_state)
 
     def env_step(self, env_params: EnvParams, env_state: NavState, action) -> NavState:
         return jax.vmap(self.env.step, in_axes=(None, 0, 0))(env_params, env_state, action)

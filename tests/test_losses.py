@@ -1,0 +1,79 @@
+"""GAE and the PPO / BC loss pieces against hand computations."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from memonav_jax.train import losses
+
+
+def gae_by_hand(reward, value, done, last_value, gamma, lam):
+    T, B = reward.shape
+    adv = np.zeros((T, B))
+    for b in range(B):
+        running = 0.0
+        for t in reversed(range(T)):
+            nxt = last_value[b] if t == T - 1 else value[t + 1, b]
+            nd = 1.0 - done[t, b]
+            delta = reward[t, b] + gamma * nxt * nd - value[t, b]
+            running = delta + gamma * lam * nd * running
+            adv[t, b] = running
+    return adv
+
+
+def test_gae_matches_a_hand_computation():
+    rng = np.random.default_rng(0)
+    reward, value = rng.normal(size=(7, 3)), rng.normal(size=(7, 3))
+    done = rng.random((7, 3)) < 0.3
+    last = rng.normal(size=3)
+    adv, ret = losses.gae(jnp.asarray(reward), jnp.asarray(value), jnp.asarray(done), jnp.asarray(last), 0.99, 0.95)
+    want = gae_by_hand(reward, value, done.astype(float), last, 0.99, 0.95)
+    np.testing.assert_allclose(adv, want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ret, want + value, rtol=1e-5, atol=1e-5)
+
+
+def test_gae_two_steps_by_arithmetic():
+    # r = [1, 2], V = [0.5, 0.25], last V = 4, no done, γ = 0.5, λ = 1:
+    # δ1 = 2 + 0.5·4 − 0.25 = 3.75; δ0 = 1 + 0.5·0.25 − 0.5 = 0.625; A0 = 0.625 + 0.5·3.75 = 2.5
+    adv, _ = losses.gae(jnp.array([[1.0], [2.0]]), jnp.array([[0.5], [0.25]]), jnp.zeros((2, 1), bool),
+                        jnp.array([4.0]), 0.5, 1.0)
+    np.testing.assert_allclose(np.asarray(adv)[:, 0], [2.5, 3.75], rtol=1e-6)
+
+
+def test_done_cuts_the_bootstrap():
+    adv, _ = losses.gae(jnp.array([[1.0]]), jnp.array([[0.0]]), jnp.array([[True]]), jnp.array([100.0]), 0.99, 0.95)
+    assert float(adv[0, 0]) == pytest.approx(1.0)
+
+
+def test_ppo_losses_at_ratio_one():
+    logits = jnp.log(jnp.array([[[0.25, 0.25, 0.25, 0.25]]]))
+    action = jnp.array([[1]])
+    old_lp = jnp.log(jnp.array([[0.25]]))
+    out = losses.ppo_losses(logits, jnp.array([[1.0]]), action, old_lp, jnp.array([[1.0]]),
+                            jnp.array([[2.0]]), jnp.array([[3.0]]), 0.2)
+    assert float(out["policy"]) == pytest.approx(-2.0)
+    assert float(out["value"]) == pytest.approx(0.5 * 4.0)
+    assert float(out["entropy"]) == pytest.approx(np.log(4.0), rel=1e-5)
+    assert float(out["clip_fraction"]) == 0.0
+
+
+def test_policy_loss_is_clipped():
+    # ratio = 2 with a positive advantage: the objective uses 1 + ε = 1.2
+    logits = jnp.log(jnp.array([[[0.5, 0.5]]]))
+    out = losses.ppo_losses(logits, jnp.zeros((1, 1)), jnp.array([[0]]), jnp.log(jnp.array([[0.25]])),
+                            jnp.zeros((1, 1)), jnp.ones((1, 1)), jnp.zeros((1, 1)), 0.2)
+    assert float(out["policy"]) == pytest.approx(-1.2, rel=1e-5)
+    assert float(out["clip_fraction"]) == 1.0
+
+
+def test_behaviour_cloning_loss_weights():
+    logits = jnp.array([[[0.0, 0.0], [10.0, -10.0]]])
+    ce = losses.behaviour_cloning_loss(logits, jnp.array([[0, 0]]), jnp.array([[1.0, 0.0]]))
+    assert float(ce) == pytest.approx(np.log(2.0), rel=1e-5)
+
+
+def test_auxiliary_losses():
+    hb, dist = losses.auxiliary_losses(jnp.zeros((1, 2)), jnp.zeros((1, 2)), jnp.array([[1.0, 0.0]]),
+                                       jnp.array([[0.5, 1.0]]), jnp.ones((1, 2)))
+    assert float(hb) == pytest.approx(np.log(2.0), rel=1e-5)
+    assert float(dist) == pytest.approx((0.0 + 0.25) / 2, rel=1e-5)
