@@ -42,13 +42,28 @@ def blocked_cells(
         top = box_center[k, 2] + box_half[k, 2]
         if top <= 0.0 or bottom >= agent_height:
             continue
+        window = _box_window(box_center[k], box_half[k], box_yaw[k], radius, grid_size)
+        if window is None:
+            continue
         c, s = np.cos(box_yaw[k]), np.sin(box_yaw[k])
-        dx, dy = gx - box_center[k, 0], gy - box_center[k, 1]
+        dx, dy = gx[window] - box_center[k, 0], gy[window] - box_center[k, 1]
         lx, ly = c * dx + s * dy, -s * dx + c * dy  # cell centre in the box frame
         ox = np.maximum(np.abs(lx) - box_half[k, 0], 0.0)
         oy = np.maximum(np.abs(ly) - box_half[k, 1], 0.0)
-        blocked |= ox * ox + oy * oy < radius * radius
+        blocked[window] |= ox * ox + oy * oy < radius * radius
     return blocked
+
+
+def _box_window(center, half, yaw, radius: float, grid_size: int):
+    """(slice, slice) of the cells a box can block: its rotated footprint's AABB grown by `radius`
+    and one cell (None when that lies off the grid).  Cells outside are farther than `radius`."""
+    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
+    reach = np.array([c * half[0] + s * half[1], s * half[0] + c * half[1]]) + radius + GRID_CELL
+    lo = np.maximum(np.floor((center[:2] - reach) / GRID_CELL).astype(int), 0)
+    hi = np.minimum(np.ceil((center[:2] + reach) / GRID_CELL).astype(int), grid_size)
+    if np.any(lo >= hi):
+        return None
+    return slice(lo[0], hi[0]), slice(lo[1], hi[1])
 
 
 def navigable_region(blocked: np.ndarray) -> np.ndarray:
