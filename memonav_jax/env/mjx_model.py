@@ -68,17 +68,32 @@ def build_template(num_boxes: int, physics: PhysicsOptions = PhysicsOptions(),
             pos=[0.0, 0.0, PARKED_Z], rgba=[0.5, 0.5, 0.5, 1.0], material="surface",
             contype=0, conaffinity=1 if collides else 0, condim=1, friction=[0.0, 0.0, 0.0],
         )
+    add_agent(world, agent_radius, agent_height, margin=physics.margin, material="surface")
+    return spec.compile()
+
+
+def add_agent(world, agent_radius: float = AGENT_RADIUS, agent_height: float = AGENT_HEIGHT,
+              margin: float = 0.0, material: str | None = "surface"):
+    """Adds the agent body to a spec's world body (in place) and returns it.
+
+    The body `AGENT_BODY` has planar joints "x", "y" (slide) and "yaw" (hinge) and carries the
+    capsule `AGENT_GEOM` of `agent_radius` standing on z = 0 with its top at `agent_height`
+    (contype 1 / conaffinity 0: it touches whatever has conaffinity 1).  `material` names an
+    existing material of the spec, or None for none.
+    """
     agent = world.add_body(name=AGENT_BODY, pos=[0.0, 0.0, 0.0])
     agent.add_joint(name="x", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0], damping=0.0)
     agent.add_joint(name="y", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0], damping=0.0)
     agent.add_joint(name="yaw", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1], damping=0.0)
     half_length = agent_height / 2 - agent_radius
-    agent.add_geom(
+    geom = agent.add_geom(
         name=AGENT_GEOM, type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[agent_radius, half_length, 0.0],
-        pos=[0.0, 0.0, agent_height / 2], rgba=[0.9, 0.2, 0.2, 1.0], material="surface",
-        contype=1, conaffinity=0, condim=1, margin=physics.margin, friction=[0.0, 0.0, 0.0], mass=10.0,
+        pos=[0.0, 0.0, agent_height / 2], rgba=[0.9, 0.2, 0.2, 1.0],
+        contype=1, conaffinity=0, condim=1, margin=margin, friction=[0.0, 0.0, 0.0], mass=10.0,
     )
-    return spec.compile()
+    if material is not None:
+        geom.material = material
+    return agent
 
 
 def box_quat(yaw):
@@ -118,6 +133,7 @@ def cpu_scene_model(template: mujoco.MjModel, scene: Scene) -> mujoco.MjModel:
     m.geom_rgba[:b, :3] = np.asarray(scene.box_rgb)
     m.geom_rbound[:b] = np.linalg.norm(np.asarray(scene.box_half), axis=-1)
     m.geom_aabb[:b, 3:] = np.asarray(scene.box_half)
+    m.geom_sameframe[:b] = 0  # the template's identity quats made them "same rotation as body": yaw ignored
     return m
 
 

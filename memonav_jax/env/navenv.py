@@ -289,6 +289,7 @@ def build_params(env: NavEnv, bank: Scene, pool: EpisodePool, chunk: int = 256) 
     Rendering is vmapped in chunks of `chunk` goals to bound memory.
     """
     cfg = env.config.panorama
+    bank = jax.tree_util.tree_map(jnp.asarray, bank)  # a numpy bank cannot be indexed by a traced scene index
     num_episodes, max_goals = pool.goals.shape[:2]
     flat_goals = jnp.asarray(pool.goals, jnp.float32).reshape(-1, 3)
     flat_scene = jnp.repeat(jnp.asarray(pool.scene_index), max_goals)
