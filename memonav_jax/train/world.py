@@ -13,15 +13,16 @@ from memonav_jax.env.simple_scenes import box_room
 
 
 def scene_bank(cfg: Config, split: str) -> Scene:
-    """The bank of `split` ("train" | "val" | "test") named by `cfg.scenes`."""
+    """The bank of `split` ("train" | "val" | "test") named by `cfg.scenes`, as device arrays."""
     sc = cfg.scenes
     if sc.source == "room":
-        room = box_room((sc.room_size, sc.room_size), num_boxes=sc.num_boxes, scene_id=0)
-        return jax.tree_util.tree_map(np.asarray, stack_scenes([room]))
-    from memonav_jax.env import scenes
+        bank = stack_scenes([box_room((sc.room_size, sc.room_size), num_boxes=sc.num_boxes, scene_id=0)])
+    else:
+        from memonav_jax.env import scenes
 
-    count = sc.train_count if split == "train" else sc.val_count
-    return scenes.load_bank(split, count, num_boxes=sc.num_boxes)
+        count = sc.train_count if split == "train" else sc.val_count
+        bank = scenes.load_bank(split, count, num_boxes=sc.num_boxes)
+    return jax.tree_util.tree_map(jax.numpy.asarray, bank)
 
 
 def make_env(cfg: Config) -> NavEnv:
