@@ -1,0 +1,66 @@
+"""Builds episode datasets (JSON, schema in docs/episodes.md) on the procedural houses of a split.
+
+One file:
+    python tools/make_episodes.py --split test --kind 1goal_hard --count 1000 \
+        --out data/episodes/test_1goal_hard.json
+The committed evaluation sets (test_/val_ × 1goal_hard, 2goal, 3goal, 4goal, 1000 each):
+    python tools/make_episodes.py --all
+
+Scenes are the first `--num-scenes` houses of the split (`scenes.scene_ids`); the episodes are
+spread evenly over them.  The seed of each file is `--seed` (episodes of one scene depend only
+on the seed, the scene id and the kind).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from memonav_jax.env import episodes, scenes
+from memonav_jax.env.scene import DEFAULT_NUM_BOXES
+
+COMMITTED_KINDS = ("1goal_hard", "2goal", "3goal", "4goal")
+COMMITTED_SPLITS = ("test", "val")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--split", choices=scenes.SPLITS, default="test")
+    parser.add_argument("--kind", choices=episodes.KINDS, default="1goal_hard")
+    parser.add_argument("--count", type=int, default=1000, help="episodes per file")
+    parser.add_argument("--num-scenes", type=int, default=20, help="houses of the split to use")
+    parser.add_argument("--num-boxes", type=int, default=DEFAULT_NUM_BOXES)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", help="output JSON path (one file)")
+    parser.add_argument("--all", action="store_true", help="write the 8 committed files into --out-dir")
+    parser.add_argument("--out-dir", default="data/episodes")
+    args = parser.parse_args(argv)
+    if not args.all and not args.out:
+        parser.error("give --out PATH for one file, or --all for the committed set")
+    if args.count < 1 or args.num_scenes < 1:
+        parser.error("--count and --num-scenes must be positive")
+    return args
+
+
+def write_one(split: str, kind: str, count: int, num_scenes: int, num_boxes: int, seed: int, out: str) -> None:
+    """Generates the houses of `split`, samples the dataset and saves it atomically at `out`."""
+    ids = scenes.scene_ids(split, num_scenes)
+    dataset = episodes.make_dataset(ids, kind, count, seed, split=split, num_boxes=num_boxes, progress=True)
+    episodes.save_dataset(dataset, out)
+    print(f"wrote {len(dataset['episodes'])} {kind} episodes on {num_scenes} {split} houses to {out}")
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.all:
+        jobs = [(s, k, os.path.join(args.out_dir, f"{s}_{k}.json")) for s in COMMITTED_SPLITS for k in COMMITTED_KINDS]
+    else:
+        jobs = [(args.split, args.kind, args.out)]
+    for split, kind, out in jobs:
+        write_one(split, kind, args.count, args.num_scenes, args.num_boxes, args.seed, out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
