@@ -1,6 +1,14 @@
-"""Shared pytest setup: CPU-only JAX, float32, and small shared fixtures."""
+"""Shared pytest setup: CPU-only JAX, a persistent compilation cache, small shared fixtures."""
 
 import os
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
+
+# Tests compile the same small update functions several times (resume, CLI, export): cache them.
+jax.config.update("jax_compilation_cache_dir", os.environ.get(
+    "MEMONAV_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "memonav_jax_test_cache")))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

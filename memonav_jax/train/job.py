@@ -26,11 +26,15 @@ from memonav_jax.train import bc, ppo, pretrain, world
 from memonav_jax.train.checkpoint import Checkpointer, CheckpointError
 from memonav_jax.train.logging import RunLogger, progress_bar, short_postfix
 from memonav_jax.train.rollout import Actor
-from memonav_jax.train.state import TrainState, new_train_state
+from memonav_jax.train.state import TrainState, all_finite, new_train_state
 
 
 class TrainingDiverged(RuntimeError):
     """A loss or parameter became NaN/inf; the last good checkpoint is left in place."""
+
+
+class Preempted(Exception):
+    """Raised internally when `stop_after` updates have run (simulated preemption)."""
 
 
 def stage_lengths(cfg: Config) -> dict[str, int]:
@@ -40,8 +44,10 @@ def stage_lengths(cfg: Config) -> dict[str, int]:
 class Job:
     """One run directory: config, scene banks, env, logger, checkpointer."""
 
-    def __init__(self, cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: bool = True):
+    def __init__(self, cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: bool = True,
+                 stop_after: int | None = None):
         self.cfg = cfg
+        self.updates_left = stop_after
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.checkpoints = Checkpointer(self.run_dir / "checkpoints", keep=cfg.run.keep_checkpoints)
@@ -110,6 +116,13 @@ class Job:
                 f"{stage} update {update}: non-finite {', '.join(sorted(bad))}; training stopped and the last good "
                 f"checkpoint in {self.checkpoints.directory} is kept (lower the learning rate or check the data)")
 
+    def count_update(self) -> None:
+        """Counts one update against `stop_after`; raises `Preempted` when it is used up."""
+        if self.updates_left is not None:
+            self.updates_left -= 1
+            if self.updates_left < 0:
+                raise Preempted()
+
     def log(self, stage: str, update: int, metrics: dict) -> dict:
         return self.logger.log(self.offsets[stage] + update, metrics)
 
@@ -143,6 +156,7 @@ def run_pretrain(job: Job, loc_variables):
     recall = jax.jit(lambda v, k: pretrain.evaluate_recall(job.actor.loc_net, v, pcfg, cfg.env.panorama, job.val_bank, k))
     bar = progress_bar("pretrain", pcfg.steps, start)
     for step in range(start + 1, pcfg.steps + 1):
+        job.count_update()
         state, metrics = update(state)
         if step % cfg.run.log_every == 0 or step % pcfg.eval_every == 0 or step == pcfg.steps:
             metrics = dict(metrics)
@@ -205,6 +219,7 @@ def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState,
     params, pool_round, tick = None, None, time.perf_counter()
     steps_per_update = (cfg.bc.num_envs * cfg.bc.clip_len if stage == "bc" else cfg.ppo.num_envs * cfg.ppo.rollout_len)
     for update in range(start + 1, total + 1):
+        job.count_update()
         round_index = (update - 1) // cfg.pool.refresh_every
         if round_index != pool_round:
             params, pool_round = job.params_for(round_index, purpose, job.train_bank, cfg.pool.kind, cfg.pool.size), round_index
@@ -222,6 +237,9 @@ def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState,
             job.check_finite(stage, update, plain)
             bar.set_postfix(short_postfix(plain, shown + (f"{stage}/sps", "eval/success")))
         if update % cfg.run.checkpoint_every == 0 or update == total:
+            if not bool(all_finite(state.params)):
+                raise TrainingDiverged(f"{stage} update {update}: parameters became non-finite; training stopped and "
+                                       f"the last good checkpoint in {job.checkpoints.directory} is kept")
             job.save(stage, update, state if carry is None else (state, carry), completed=update == total,
                      policy={"variables": state.variables, "loc_variables": state.loc_variables})
         bar.update(1)
@@ -229,9 +247,14 @@ def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState,
     return state.variables, state.loc_variables
 
 
-def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: bool = True):
-    """Runs every stage of `cfg.run.stages`. Returns (policy variables, F_loc variables)."""
-    job = Job(cfg, run_dir, resume=resume, tensorboard=tensorboard)
+def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: bool = True,
+        stop_after: int | None = None):
+    """Runs every stage of `cfg.run.stages`. Returns (policy variables, F_loc variables).
+
+    `stop_after` stops the job (returning None) after that many updates in this call, as a
+    preemption would; `resume=True` then continues from the latest checkpoint.
+    """
+    job = Job(cfg, run_dir, resume=resume, tensorboard=tensorboard, stop_after=stop_after)
     try:
         k_pol, k_loc = jax.random.split(jax.random.fold_in(job.key, 0))
         variables, loc_variables = fresh_policy(cfg, k_pol), fresh_loc(job.actor, cfg, k_loc)
@@ -245,6 +268,8 @@ def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: boo
             else:
                 variables, loc_variables = run_ppo(job, variables, loc_variables)
             job.resume_meta = None
+    except Preempted:
+        return None
     finally:
         job.logger.close()
     return variables, loc_variables

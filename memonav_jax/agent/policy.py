@@ -1,0 +1,450 @@
+"""The navigation agents (MemoNav, VGM, CNN-LSTM) assembled from their parts, and the agent step.
+
+`MemoNavNet` is one Flax module for every variant (it branches on the static `AgentConfig`).
+Per step (paper Algorithm 1, REFERENCE.md §5–§8), for the map-based variants:
+
+    e_cur, e_goal = F_vis(obs), F_vis(goal)                       shared weights
+    v_i  = MLP([m_i + PE(τ_i), e_goal])                           τ_i = step − last_visit_i
+    W    = graph({v_i retained} ∪ {LTM})                          GATv2 (or GCN); LTM last node
+    keys = [LTM out] + [W_i + PE(τ_i)]                             masked by retained
+    f_goal, α = D_goal(e_goal, keys);  f_cur = D_cur(e_cur, keys)
+    x    = LSTM([MLP([f_cur, f_goal, e_cur]), Embed(prev action)]) → actor, critic
+    aux  = have_been(f_cur), distance([f_cur, f_goal])
+
+`agent_step` wraps it into the pure per-step function: memory update with the (frozen, caller
+computed) F_loc embedding, the network with the forget mask of the previous step, then forgetting
+by this step's goal attention (it takes effect one step late, REFERENCE.md §7.6).
+
+Departures from the paper / reference code, with reasons:
+- The LTM (global node) links only to retained nodes; the reference also links it to forgotten
+  and (in batched training) to padded slots (REFERENCE §7.3).  Ours: padded and forgotten slots
+  must not influence any output (DESIGN.md "Forgetting"); the masking is in `graph.py`.
+- The recurrent LTM ("respawn") restarts from zero at every episode start, also in PPO rollouts;
+  the reference carries it across episodes during rollouts and resets it every 256 steps.  Ours
+  follows the paper (an episode's LTM aggregates that episode's STM), and the network's output
+  then depends only on the stored state and the flags, so replays reproduce rollouts.
+- random_node / mean_stm (paper Table 4) take the goal-fused STM features (the graph's inputs);
+  the paper says "STM feature" without naming the stage.  The random node is drawn uniformly
+  among retained nodes at every step, in training and evaluation alike ('ltm' RNG stream).
+- The LTM key is token 0 of the decoders (as in the reference); in the graph it is the last node
+  (`graph.with_global_node`); the order is immaterial to the result.
+- GATv2 runs over padded neighbour lists (`graph_impl="neighbours"`, width `max_degree`, most
+  recently visited neighbours kept); `graph_impl="dense"` is the reference's full form.
+- F_vis encodes the current and goal panoramas in one batch of 2B (so its running input
+  statistics, when updated, see both at once, as the reference's two calls do in sequence).  A
+  cached goal embedding can be passed as obs["goal_embedding"] instead of the goal images.
+- Policy fusion 3D → 2D → H (1536 → 1024 → 512 at paper sizes); the reference's fixed numbers.
+- CNN-LSTM (paper supp. "Reproduction of CNNLSTM"): PE(step) is added to e_cur ("positional
+  embeddings added to the encoded observations"), concat[e_goal, e_cur] → Linear(H); the last F of
+  those (zeros before the episode start) → Linear(H) over their concatenation → ReLU → LSTM.
+  Its aux heads read f_cur = e_cur and f_goal = e_goal.  Frames are H-sized (B, F, H).
+- The action is not sampled here: the caller samples from `logits` and stores the executed action
+  with `state.replace(prev_action=action)` (teacher forcing feeds the expert's action instead).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from memonav_jax.agent import memory as graph_memory
+from memonav_jax.agent.agent_config import AgentConfig
+from memonav_jax.agent.decoders import AttentionDecoder
+from memonav_jax.agent.encoders import VisualEncoder
+from memonav_jax.agent.graph import (GATv2, GCN, sinusoidal_time_encoding, split_global_node,
+                                     with_global_node)
+from memonav_jax.agent.memory import GraphMemory
+
+NO_ACTION = -1  # prev_action before the first action of an episode (embedding row 0)
+CNNLSTM_MEMORY_SLOTS = 2  # the CNN-LSTM keeps a placeholder memory of the minimum size
+OBS_IMAGE_KEYS = ("rgb", "depth", "goal_rgb", "goal_depth")
+
+
+@struct.dataclass
+class AgentState:
+    """The agent's recurrent state; every field has a leading batch axis B.
+
+    memory:         GraphMemory of (B, M, ...) arrays (M = capacity; 2 unused slots for cnnlstm).
+    lstm_h, lstm_c: (B, L, H) float32 LSTM state per layer.
+    ltm:            (B, D) float32 global-node input of the next step (recurrent LTM; else 0).
+    prev_action:    (B,) int32 the action executed after the last step (NO_ACTION = none yet).
+    goal_attention: (B, M) float32 goal-decoder attention over map slots of the last step.
+    frames:         (B, F, H) float32 the last F projected observations (cnnlstm; else 0).
+    step:           (B,) int32 time since episode start of the last processed observation.
+    """
+
+    memory: GraphMemory
+    lstm_h: jnp.ndarray
+    lstm_c: jnp.ndarray
+    ltm: jnp.ndarray
+    prev_action: jnp.ndarray
+    goal_attention: jnp.ndarray
+    frames: jnp.ndarray
+    step: jnp.ndarray
+
+
+@struct.dataclass
+class PolicyOutput:
+    """What the network gives per step (leading B; add T in front for sequences).
+
+    logits (B, A), value (B,), have_been_logit (B,), distance_logit (B,): float32.
+    goal_attention: (B, M) goal-decoder attention over the map slots only (0 on padded and
+    forgotten slots and for cnnlstm).  ltm_out: (B, D) global-node output (0 without an LTM).
+    """
+
+    logits: jnp.ndarray
+    value: jnp.ndarray
+    have_been_logit: jnp.ndarray
+    distance_logit: jnp.ndarray
+    goal_attention: jnp.ndarray
+    ltm_out: jnp.ndarray
+
+
+@struct.dataclass
+class RecurrentCarry:
+    """The network's new recurrent tensors: lstm_h, lstm_c (B, L, H), frames (B, F, H)."""
+
+    lstm_h: jnp.ndarray
+    lstm_c: jnp.ndarray
+    frames: jnp.ndarray
+
+
+def compute_dtype(cfg: AgentConfig) -> Any:
+    """The jnp dtype of the network's activations."""
+    return jnp.bfloat16 if cfg.compute_dtype == "bfloat16" else jnp.float32
+
+
+def memory_slots(cfg: AgentConfig) -> int:
+    """M, the number of memory slots the agent state holds."""
+    return cfg.capacity if cfg.has_map else CNNLSTM_MEMORY_SLOTS
+
+
+class MLP(nn.Module):
+    """Dense layers with ReLU between them (and after the last one when `final_relu`)."""
+
+    features: tuple[int, ...]
+    final_relu: bool = False
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        """x (..., D_in) -> (..., features[-1])."""
+        for i, width in enumerate(self.features):
+            x = nn.Dense(width, dtype=self.dtype, name=f"dense{i}")(x)
+            if i < len(self.features) - 1 or self.final_relu:
+                x = nn.relu(x)
+        return x
+
+
+class MemoNavNet(nn.Module):
+    """The MemoNav / VGM / CNN-LSTM network (see the module docstring for the pipeline).
+
+    Variables: 'params' and 'batch_stats' (F_vis input statistics).  RNG streams: 'dropout'
+    (only when train) and 'ltm' (ltm="random_node" only).
+    """
+
+    cfg: AgentConfig
+
+    def setup(self):
+        cfg, dtype = self.cfg, compute_dtype(self.cfg)
+        dim = cfg.embed_dim
+        self.visual_encoder = VisualEncoder(cfg.vis_base_width, dim, tuple(cfg.vis_blocks), dtype=dtype)
+        if cfg.has_map:
+            self.goal_fusion = MLP((dim, dim), dtype=dtype)
+            self.graph = self._make_graph(dtype)
+            if cfg.ltm == "embedding":
+                self.ltm_token = self.param("ltm_token", nn.initializers.zeros, (dim,), jnp.float32)
+            decoder = dict(dim=dim, heads=cfg.heads, ffn=cfg.ffn, dropout=cfg.dropout, dtype=dtype)
+            self.goal_decoder = AttentionDecoder(**decoder)
+            self.cur_decoder = AttentionDecoder(**decoder)
+            self.fusion = MLP((2 * dim, cfg.hidden), final_relu=True, dtype=dtype)
+        else:
+            self.frame_projection = nn.Dense(cfg.hidden, dtype=dtype)
+            self.frame_condenser = nn.Dense(cfg.hidden, dtype=dtype)
+        self.action_embedding = nn.Embed(cfg.num_actions + 1, cfg.action_embed)
+        orthogonal = nn.initializers.orthogonal()
+        self.lstm = [nn.OptimizedLSTMCell(cfg.hidden, kernel_init=orthogonal, recurrent_kernel_init=orthogonal,
+                                          bias_init=nn.initializers.zeros, dtype=dtype)
+                     for _ in range(cfg.lstm_layers)]
+        self.actor = nn.Dense(cfg.num_actions, kernel_init=nn.initializers.orthogonal(0.01),
+                              bias_init=nn.initializers.zeros, dtype=dtype)
+        self.critic = nn.Dense(1, kernel_init=orthogonal, bias_init=nn.initializers.zeros, dtype=dtype)
+        self.have_been_head = MLP((dim, 1), dtype=dtype)
+        self.distance_head = MLP((dim, 1), dtype=dtype)
+
+    def _make_graph(self, dtype):
+        cfg = self.cfg
+        if cfg.graph == "gcn":
+            return GCN(cfg.embed_dim, cfg.graph_layers, cfg.dropout, dtype=dtype)
+        return GATv2(cfg.embed_dim, cfg.graph_layers, cfg.dropout, cfg.max_degree, cfg.graph_impl,
+                     cfg.graph_gather, dtype=dtype)
+
+    def __call__(self, obs: dict, state: AgentState, episode_start: jnp.ndarray, train: bool = False,
+                 forgetting: bool = False, update_stats: bool = False):
+        """One step for a batch.
+
+        obs: rgb (B, H, W, 3) uint8, depth (B, H, W, 1) f32, goal_rgb, goal_depth (same shapes),
+        or goal_embedding (B, D) instead of the goal images.  state: the AgentState of this step
+        (memory already updated with this observation, step = its time).  episode_start (B,) bool
+        zeroes the LSTM state, the previous action, the recurrent LTM and the frames.
+        forgetting: honour memory.forgotten (else every valid node is retained).
+        update_stats: update F_vis's input statistics (needs mutable=['batch_stats']).
+        Returns (PolicyOutput, RecurrentCarry).
+        """
+        e_cur, e_goal = self.encode(obs, update_stats)
+        if self.cfg.has_map:
+            x, f_cur, f_goal, attention, ltm_out = self._map_branch(e_cur, e_goal, state, episode_start,
+                                                                    train, forgetting)
+            frames = state.frames
+        else:
+            x, frames = self._frame_branch(e_cur, e_goal, state, episode_start)
+            f_cur, f_goal = e_cur, e_goal
+            attention = jnp.zeros(state.goal_attention.shape, jnp.float32)
+            ltm_out = jnp.zeros(e_cur.shape, jnp.float32)
+        x = jnp.concatenate([x, self._previous_action(state.prev_action, episode_start)], axis=-1)
+        x, lstm_h, lstm_c = self._recurrent(x, state.lstm_h, state.lstm_c, episode_start)
+        out = self._heads(x, f_cur, f_goal, attention, ltm_out)
+        return out, RecurrentCarry(lstm_h=lstm_h, lstm_c=lstm_c, frames=frames)
+
+    def encode(self, obs: dict, update_stats: bool = False):
+        """F_vis of the current and goal panoramas: -> (e_cur (B, D), e_goal (B, D)) float32."""
+        if "goal_embedding" in obs:
+            return self.visual_encoder(obs["rgb"], obs["depth"], update_stats), obs["goal_embedding"]
+        rgb = jnp.concatenate([obs["rgb"], obs["goal_rgb"]], axis=0)
+        depth = jnp.concatenate([obs["depth"], obs["goal_depth"]], axis=0)
+        both = self.visual_encoder(rgb, depth, update_stats)
+        return jnp.split(both, 2, axis=0)
+
+    def encode_goal(self, goal_rgb: jnp.ndarray, goal_depth: jnp.ndarray) -> jnp.ndarray:
+        """F_vis of goal panoramas (B, H, W, 3) uint8, (B, H, W, 1) -> (B, D), to cache per goal."""
+        return self.visual_encoder(goal_rgb, goal_depth)
+
+    def _map_branch(self, e_cur, e_goal, state, episode_start, train, forgetting):
+        mem = state.memory if forgetting else jax.vmap(graph_memory.restore_all)(state.memory)
+        mask = jax.vmap(graph_memory.retained)(mem)
+        adjacency = jax.vmap(graph_memory.retained_adjacency)(mem)
+        time_code = sinusoidal_time_encoding(state.step[:, None] - mem.last_visit, self.cfg.embed_dim,
+                                             self.cfg.time_table)
+        goal = jnp.broadcast_to(e_goal[:, None], mem.features.shape[:2] + e_goal.shape[-1:])
+        nodes = self.goal_fusion(jnp.concatenate([mem.features + time_code, goal], axis=-1))
+        nodes_out, ltm_out = self._working_memory(nodes, adjacency, mask, mem.last_visit, state.ltm,
+                                                  episode_start, train)
+        keys, key_mask = self._decoder_keys(nodes_out + time_code, ltm_out, mask)
+        f_goal, goal_attention = self.goal_decoder(e_goal, keys, key_mask, train)
+        f_cur, _ = self.cur_decoder(e_cur, keys, key_mask, train)
+        goal_attention = goal_attention[:, 1:] if self.cfg.ltm_is_key else goal_attention
+        x = self.fusion(jnp.concatenate([f_cur, f_goal, e_cur], axis=-1))
+        return x, f_cur, f_goal, goal_attention, ltm_out
+
+    def _working_memory(self, nodes, adjacency, mask, last_visit, ltm, episode_start, train):
+        """Graph over retained nodes (+ LTM): -> (nodes_out (B, M, D), ltm_out (B, D))."""
+        priority = last_visit.astype(jnp.float32)
+        if not self.cfg.has_ltm:
+            return self._run_graph(nodes, adjacency, mask, train, priority, False), jnp.zeros_like(nodes[:, 0])
+        ltm_in = self._ltm_input(nodes, mask, ltm, episode_start)
+        x, adjacency, mask = with_global_node(nodes, adjacency, mask, ltm_in)
+        return split_global_node(self._run_graph(x, adjacency, mask, train, priority, True))
+
+    def _run_graph(self, x, adjacency, mask, train, priority, global_node):
+        if self.cfg.graph == "gcn":
+            return self.graph(x, adjacency, mask, train)
+        return self.graph(x, adjacency, mask, train, priority=priority, global_node=global_node)
+
+    def _ltm_input(self, nodes, mask, ltm, episode_start):
+        """The global node's input (B, D) for the configured LTM mode."""
+        mode, batch = self.cfg.ltm, nodes.shape[0]
+        if mode == "embedding":
+            return jnp.broadcast_to(self.ltm_token, (batch, nodes.shape[-1])).astype(nodes.dtype)
+        if mode == "recurrent":
+            return jnp.where(episode_start[:, None], 0.0, ltm).astype(nodes.dtype)
+        if mode == "mean_stm":
+            total = jnp.where(mask[..., None], nodes, 0.0).sum(axis=1)
+            return total / jnp.maximum(mask.sum(axis=1, keepdims=True), 1).astype(nodes.dtype)
+        return random_retained_node(self.make_rng("ltm"), nodes, mask)
+
+    def _decoder_keys(self, nodes_out, ltm_out, mask):
+        """-> (keys (B, [1+]M, D), key_mask (B, [1+]M) bool); LTM first when it is a WM key."""
+        if not self.cfg.ltm_is_key:
+            return nodes_out, mask
+        keys = jnp.concatenate([ltm_out[:, None].astype(nodes_out.dtype), nodes_out], axis=1)
+        return keys, jnp.concatenate([jnp.ones_like(mask[:, :1]), mask], axis=1)
+
+    def _frame_branch(self, e_cur, e_goal, state, episode_start):
+        """CNN-LSTM input: -> (x (B, H), frames (B, F, H))."""
+        e_cur = e_cur + sinusoidal_time_encoding(state.step, self.cfg.embed_dim, self.cfg.time_table)
+        projected = self.frame_projection(jnp.concatenate([e_goal, e_cur], axis=-1)).astype(jnp.float32)
+        previous = jnp.where(episode_start[:, None, None], 0.0, state.frames)
+        frames = jnp.concatenate([previous[:, 1:], projected[:, None]], axis=1)
+        x = nn.relu(self.frame_condenser(frames.reshape(frames.shape[0], -1)))
+        return x, frames
+
+    def _previous_action(self, prev_action, episode_start):
+        index = jnp.where(episode_start, 0, prev_action + 1)
+        return self.action_embedding(index.astype(jnp.int32)).astype(jnp.float32)
+
+    def _recurrent(self, x, lstm_h, lstm_c, episode_start):
+        """Stacked LSTM, state zeroed at episode start: -> (out (B, H), h (B, L, H), c (B, L, H))."""
+        keep = ~episode_start[:, None, None]
+        lstm_h, lstm_c = jnp.where(keep, lstm_h, 0.0), jnp.where(keep, lstm_c, 0.0)
+        hs, cs = [], []
+        for layer, cell in enumerate(self.lstm):
+            (c, h), x = cell((lstm_c[:, layer], lstm_h[:, layer]), x)
+            cs.append(c.astype(jnp.float32))
+            hs.append(h.astype(jnp.float32))
+        return x.astype(jnp.float32), jnp.stack(hs, axis=1), jnp.stack(cs, axis=1)
+
+    def _heads(self, x, f_cur, f_goal, attention, ltm_out) -> PolicyOutput:
+        as_f32 = lambda y: y.astype(jnp.float32)
+        return PolicyOutput(
+            logits=as_f32(self.actor(x)),
+            value=as_f32(self.critic(x)[:, 0]),
+            have_been_logit=as_f32(self.have_been_head(f_cur)[:, 0]),
+            distance_logit=as_f32(self.distance_head(jnp.concatenate([f_cur, f_goal], axis=-1))[:, 0]),
+            goal_attention=as_f32(attention),
+            ltm_out=as_f32(ltm_out),
+        )
+
+
+def random_retained_node(key, nodes: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """A uniformly chosen retained row of nodes (B, M, D) per env (zeros where none): -> (B, D)."""
+    logits = jnp.where(mask, 0.0, -jnp.inf)
+    choice = jax.random.categorical(key, jnp.where(mask.any(axis=1, keepdims=True), logits, 0.0))
+    picked = jnp.take_along_axis(nodes, choice[:, None, None], axis=1)[:, 0]
+    return jnp.where(mask.any(axis=1, keepdims=True), picked, 0.0)
+
+
+def initial_agent_state(cfg: AgentConfig, batch: int) -> AgentState:
+    """The state before any step: empty memories, zero LSTM / LTM / frames, no previous action."""
+    if not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch must be a positive int (the number of envs), got {batch!r}.")
+    empty = graph_memory.empty_memory(memory_slots(cfg), cfg.embed_dim)
+    memory = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), empty)
+    lstm = jnp.zeros((batch, cfg.lstm_layers, cfg.hidden), jnp.float32)
+    return AgentState(
+        memory=memory,
+        lstm_h=lstm,
+        lstm_c=lstm,
+        ltm=jnp.zeros((batch, cfg.embed_dim), jnp.float32),
+        prev_action=jnp.full((batch,), NO_ACTION, jnp.int32),
+        goal_attention=jnp.zeros((batch, memory_slots(cfg)), jnp.float32),
+        frames=jnp.zeros((batch, cfg.frames, cfg.hidden), jnp.float32),
+        step=jnp.zeros((batch,), jnp.int32),
+    )
+
+
+def dummy_observation(batch: int, obs_shape: tuple[int, int]) -> dict:
+    """An all-zero obs dict for `batch` panoramas of obs_shape (H, W)."""
+    height, width = _checked_obs_shape(obs_shape)
+    rgb = jnp.zeros((batch, height, width, 3), jnp.uint8)
+    depth = jnp.zeros((batch, height, width, 1), jnp.float32)
+    return {"rgb": rgb, "depth": depth, "goal_rgb": rgb, "goal_depth": depth}
+
+
+def init_params(cfg: AgentConfig, key, obs_shape: tuple[int, int] = (64, 252)) -> dict:
+    """Fresh network variables {'params', 'batch_stats'} for panoramas of obs_shape (H, W)."""
+    k_params, k_dropout, k_ltm = jax.random.split(key, 3)
+    state = initial_agent_state(cfg, 1)
+    rngs = {"params": k_params, "dropout": k_dropout, "ltm": k_ltm}
+    return MemoNavNet(cfg).init(rngs, dummy_observation(1, obs_shape), state, jnp.ones((1,), bool))
+
+
+def agent_step(params: dict, state: AgentState, obs: dict, loc_embedding, episode_start, goal_changed,
+               cfg: AgentConfig, key, train: bool = False, forgetting: bool | None = None):
+    """One pure agent step for a batch of B envs.
+
+    params: the variables {'params', 'batch_stats'}.  state: AgentState of the previous step.
+    obs: see `MemoNavNet.__call__`.  loc_embedding: (B, D) F_loc embedding of obs (ignored, may be
+    None, for cnnlstm).  episode_start, goal_changed: (B,) bool.  key: PRNG key (dropout when
+    train; the random_node LTM).  train, forgetting: static Python bools; forgetting None →
+    cfg.forgetting_active(train).  Order: step_memory (localise; reset at episode start; restore
+    all on goal change) → network with the forget mask left by the previous step → if forgetting,
+    forget_lowest(memory, this step's goal attention) for the next step.
+    Returns (PolicyOutput, new AgentState).  The new state keeps the old prev_action: set the
+    executed action with `state.replace(prev_action=action)`.  Batch statistics are not updated.
+    """
+    forgetting = _resolve_forgetting(cfg, train, forgetting)
+    episode_start, goal_changed = _checked_flags(state, episode_start, goal_changed)
+    _check_obs(obs, state.step.shape[0], cfg)
+    step = jnp.where(episode_start, 0, state.step + 1).astype(jnp.int32)
+    memory = state.memory
+    if cfg.has_map:
+        memory = update_memory(memory, loc_embedding, step, episode_start, goal_changed, cfg)
+    current = state.replace(memory=memory, step=step)
+    out, carry = MemoNavNet(cfg).apply(params, obs, current, episode_start, train=train,
+                                       forgetting=forgetting, rngs=_step_rngs(key, train))
+    if forgetting:
+        memory = jax.vmap(graph_memory.forget_lowest, in_axes=(0, 0, None))(
+            memory, out.goal_attention, cfg.forget_fraction)
+    new_state = current.replace(
+        memory=memory, lstm_h=carry.lstm_h, lstm_c=carry.lstm_c, frames=carry.frames,
+        ltm=out.ltm_out if cfg.ltm == "recurrent" else current.ltm, goal_attention=out.goal_attention)
+    return out, new_state
+
+
+def update_memory(memory: GraphMemory, loc_embedding, step, episode_start, goal_changed,
+                  cfg: AgentConfig) -> GraphMemory:
+    """vmapped `memory.step_memory`: memory (B, ...), loc_embedding (B, D), step/flags (B,)."""
+    loc_embedding = jnp.asarray(loc_embedding) if loc_embedding is not None else None
+    expected = (step.shape[0], cfg.embed_dim)
+    if loc_embedding is None or loc_embedding.shape != expected:
+        got = None if loc_embedding is None else loc_embedding.shape
+        raise ValueError(f"loc_embedding must be the (B, D) = {expected} F_loc embeddings of the "
+                         f"observations, got {got}.")
+    update = jax.vmap(graph_memory.step_memory, in_axes=(0, 0, 0, 0, 0, None))
+    memory, _ = update(memory, loc_embedding, step, episode_start, goal_changed, cfg.memory_config())
+    return memory
+
+
+def _resolve_forgetting(cfg: AgentConfig, train: bool, forgetting: bool | None) -> bool:
+    if forgetting is None:
+        return cfg.forgetting_active(train)
+    if not isinstance(forgetting, bool):
+        raise ValueError(f"forgetting must be a static Python bool or None, got {forgetting!r}.")
+    if forgetting and not cfg.has_map:
+        raise ValueError("forgetting=True needs a map-based variant (memonav or vgm), not cnnlstm.")
+    return forgetting
+
+
+def _step_rngs(key, train: bool) -> dict:
+    k_dropout, k_ltm = jax.random.split(key)
+    return {"dropout": k_dropout, "ltm": k_ltm} if train else {"ltm": k_ltm}
+
+
+def _checked_flags(state: AgentState, episode_start, goal_changed):
+    batch = state.step.shape
+    flags = []
+    for name, flag in (("episode_start", episode_start), ("goal_changed", goal_changed)):
+        flag = jnp.asarray(flag)
+        if flag.shape != batch:
+            raise ValueError(f"{name} must be a (B,) = {batch} bool array, one flag per env, got shape "
+                             f"{flag.shape}.")
+        flags.append(flag.astype(bool))
+    return flags
+
+
+def _check_obs(obs: dict, batch: int, cfg: AgentConfig) -> None:
+    needed = ("rgb", "depth") + (() if "goal_embedding" in obs else ("goal_rgb", "goal_depth"))
+    missing = [k for k in needed if k not in obs]
+    if missing:
+        raise ValueError(f"obs lacks {missing}; it needs rgb, depth and goal_rgb, goal_depth (or "
+                         "goal_embedding (B, D)).")
+    if obs["rgb"].ndim != 4 or obs["rgb"].shape[0] != batch or obs["rgb"].shape[-1] != 3:
+        raise ValueError(f"obs['rgb'] must be (B={batch}, H, W, 3) uint8, got {obs['rgb'].shape}.")
+    image = obs["rgb"].shape[:3]
+    for k in needed[1:]:
+        want = image + (1,) if "depth" in k else obs["rgb"].shape
+        if obs[k].shape != want:
+            raise ValueError(f"obs[{k!r}] must have shape {want} to match obs['rgb'], got {obs[k].shape}.")
+    if "goal_embedding" in obs and obs["goal_embedding"].shape != (batch, cfg.embed_dim):
+        raise ValueError(f"obs['goal_embedding'] must be (B, D) = {(batch, cfg.embed_dim)}, got "
+                         f"{obs['goal_embedding'].shape}.")
+
+
+def _checked_obs_shape(obs_shape) -> tuple[int, int]:
+    if len(obs_shape) != 2 or any(not isinstance(n, int) or n < 1 for n in obs_shape):
+        raise ValueError(f"obs_shape must be (H, W) positive ints, e.g. (64, 252), got {obs_shape!r}.")
+    return tuple(obs_shape)

@@ -1,0 +1,94 @@
+"""The training job: stages, resume equality, NaN stop, checkpoint errors, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import pytest
+
+from memonav_jax.train import job as job_lib
+from memonav_jax.train.__main__ import main as train_main
+from memonav_jax.train.checkpoint import Checkpointer, CheckpointError
+from tests.helpers import assert_finite_tree, assert_trees_equal, tiny_config
+
+STAGES = "run.stages=[bc,ppo]"
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("full")
+    variables, loc = job_lib.run(tiny_config(STAGES), run_dir, tensorboard=False)
+    return run_dir, variables, loc
+
+
+def test_job_writes_metrics_checkpoints_and_config(uninterrupted):
+    run_dir, variables, _ = uninterrupted
+    assert_finite_tree(variables)
+    lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    keys = set().union(*lines)
+    assert {"bc/action_ce", "train/success", "train/policy", "ppo/sps", "bc/sps"} <= keys
+    assert [x["step"] for x in lines] == [1, 2, 3, 4]
+    assert (run_dir / "config.yaml").is_file()
+    assert Checkpointer(run_dir / "checkpoints").latest_step() == 4
+
+
+def test_resume_gives_identical_parameters(uninterrupted, tmp_path):
+    _, variables, _ = uninterrupted
+    cfg = tiny_config(STAGES)
+    assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=3) is None  # stops inside PPO
+    assert Checkpointer(tmp_path / "checkpoints").read_meta()["stage"] == "ppo"
+    resumed, _ = job_lib.run(cfg, tmp_path, resume=True, tensorboard=False)
+    assert_trees_equal(resumed, variables)
+
+
+def test_resume_with_another_config_is_refused(uninterrupted):
+    run_dir, _, _ = uninterrupted
+    with pytest.raises(CheckpointError, match="another config"):
+        job_lib.Job(tiny_config(STAGES, "ppo.lr=1e-3"), run_dir, resume=True, tensorboard=False)
+
+
+def test_resume_without_checkpoint_is_a_clear_cli_error(tmp_path, capsys):
+    code = train_main(["--config", "configs/quick.yaml", "--run-dir", str(tmp_path), "--resume", "--no-tensorboard"])
+    assert code == 2
+    assert "holds no checkpoint" in capsys.readouterr().err
+
+
+def test_corrupted_checkpoint_is_a_clear_error(uninterrupted, tmp_path):
+    import shutil
+
+    run_dir, _, _ = uninterrupted
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    latest = copy / "checkpoints" / "4"
+    for f in (latest / "state").rglob("*"):
+        if f.is_file() and f.stat().st_size > 0:
+            f.write_bytes(b"garbage")
+    (latest / "meta" / "metadata").write_text("{not json")
+    with pytest.raises(CheckpointError, match="partial or corrupted"):
+        Checkpointer(copy / "checkpoints").read_meta()
+    shutil.rmtree(latest / "meta")
+    with pytest.raises(CheckpointError):
+        job_lib.Job(tiny_config(STAGES), copy, resume=True, tensorboard=False)
+
+
+def test_bad_override_is_refused_before_compiling(tmp_path, capsys):
+    assert train_main(["--run-dir", str(tmp_path), "ppo.lrr=1"]) == 2
+    assert "did you mean 'ppo.lr'" in capsys.readouterr().err
+    assert train_main(["--run-dir", str(tmp_path), "ppo.num_envs=-3"]) == 2
+
+
+def test_nan_stops_training_and_keeps_the_last_good_checkpoint(tmp_path):
+    cfg = tiny_config("run.stages=[bc]", "bc.updates=3", "bc.lr=1e38", "bc.max_grad_norm=1e38")
+    with pytest.raises(job_lib.TrainingDiverged, match="last good checkpoint"):
+        job_lib.run(cfg, tmp_path, tensorboard=False)
+    ckpt = Checkpointer(tmp_path / "checkpoints")
+    policy, _, _ = ckpt.restore_policy()
+    assert_finite_tree(policy["variables"])
+
+
+def test_pretrain_stage_reports_recall(tmp_path):
+    job_lib.run(tiny_config("run.stages=[pretrain]"), tmp_path, tensorboard=False)
+    lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert 0.0 <= lines[-1]["pretrain/val_recall_at_1"] <= 1.0
+    assert jax.tree_util.tree_leaves(lines)
