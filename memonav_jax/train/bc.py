@@ -44,6 +44,7 @@ def bc_update(actor: Actor, cfg: BCConfig, env_params: EnvParams, state: TrainSt
     key, k_reset, k_loss = jax.random.split(state.key, 3)
     env_state = actor.reset(env_params, k_reset, cfg.num_envs)
     start = actor.shard(policy.initial_agent_state(actor.cfg, cfg.num_envs))
+    state = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, env_state.obs))
     _, records, stats = actor.expert_segment(state.loc_variables, env_params, env_state, cfg.clip_len)
     grads, parts = jax.grad(bc_loss, has_aux=True)(state.params, state, actor, cfg, env_params, start, records, k_loss)
     parts["grad_norm"] = optax.global_norm(grads)

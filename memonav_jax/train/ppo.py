@@ -37,6 +37,7 @@ def ppo_update(actor: Actor, cfg: PPOConfig, env_params: EnvParams, state: Train
     optimizer = ppo_optimizer(cfg)
     key, k_roll, k_epochs = jax.random.split(state.key, 3)
     start = carry.agent_state
+    state = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, carry.env_state.obs))
     carry, records, stats, last_value = actor.policy_segment(
         state.variables, state.loc_variables, env_params, carry, k_roll, cfg.rollout_len)
     advantages, returns = losses.gae(records.reward, records.value, records.done, last_value, cfg.gamma, cfg.gae_lambda)

@@ -15,7 +15,7 @@ from flax import struct
 from memonav_jax import parallel
 from memonav_jax.agent import policy
 from memonav_jax.agent.agent_config import AgentConfig
-from memonav_jax.agent.encoders import LocalizationEncoder
+from memonav_jax.agent.encoders import LocalizationEncoder, RunningMeanAndVar, encoder_input
 from memonav_jax.env.navenv import EnvParams, NavEnv, NavState
 
 
@@ -152,6 +152,18 @@ class Actor:
 
         state, (records, stats) = jax.lax.scan(body, env_state, None, length=length)
         return state, records, sum_stats(stats)
+
+    def updated_input_stats(self, batch_stats: dict, obs) -> dict:
+        """F_vis's running input statistics merged with a batch of observations (current + goal).
+
+        Once per update, on the segment's first observations: the reference updates them on every
+        training forward pass; once per update over B·2 panoramas gives the same estimate cheaply.
+        """
+        stats = batch_stats["visual_encoder"]["input_norm"]
+        x = jnp.concatenate([encoder_input(obs["rgb"], obs["depth"]), encoder_input(obs["goal_rgb"], obs["goal_depth"])])
+        _, new = RunningMeanAndVar().apply({"batch_stats": stats}, x, True, mutable=["batch_stats"])
+        encoder_stats = {**batch_stats["visual_encoder"], "input_norm": new["batch_stats"]}
+        return {**batch_stats, "visual_encoder": encoder_stats}
 
     def replay(self, variables, env_params, start: policy.AgentState, records: StepRecord, key,
                train: bool = True, remat: bool = True):
