@@ -31,12 +31,15 @@ def parse_args(argv):
     p.add_argument("--greedy", action="store_true", help="argmax actions (default: sampled, as the paper)")
     p.add_argument("--noise", action="store_true", help="actuation noise on (the paper's protocol)")
     p.add_argument("--seed", type=int, default=1, help="evaluation seed (default 1, as the reference)")
+    p.add_argument("--limit", type=int, help="evaluate only the first N episodes of each dataset")
     p.add_argument("--chunk", type=int, default=1024, help="episodes run at once (lower it to save memory)")
     p.add_argument("--out", required=True, help="output JSON file")
     p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. env.max_steps=300")
     args = p.parse_args(argv)
     if args.forget is not None and not 0.0 <= args.forget < 1.0:
         p.error(f"--forget must be in [0, 1), got {args.forget}")
+    if args.limit is not None and args.limit <= 0:
+        p.error(f"--limit must be positive, got {args.limit}")
     if args.chunk <= 0:
         p.error(f"--chunk must be positive, got {args.chunk}")
     return args
@@ -58,12 +61,12 @@ def dataset_name(path: str) -> str:
 
 
 def evaluate_dataset(actor, variables, loc_variables, path: str, num_boxes: int, seed: int, chunk: int,
-                     greedy: bool) -> tuple[dict, list[dict]]:
-    """(summary, per-episode records) of one dataset file."""
+                     greedy: bool, limit: int | None = None) -> tuple[dict, list[dict]]:
+    """(summary, per-episode records) of one dataset file (its first `limit` episodes if given)."""
     from memonav_jax.evaluation import evaluate_pool
     from memonav_jax.train import world
 
-    eps, params = world.dataset_params(actor.env, path, num_boxes)
+    eps, params = world.dataset_params(actor.env, path, num_boxes, limit=limit)
     bar = tqdm(total=len(eps), desc=dataset_name(path), unit="ep")
     res = evaluate_pool(actor, variables, loc_variables, params, jax.random.PRNGKey(seed), chunk=chunk,
                         greedy=greedy, progress=bar.update)
@@ -98,7 +101,7 @@ def main(argv=None) -> int:
         results = {}
         for path in args.episodes:
             summary, per_episode = evaluate_dataset(actor, variables, loc_variables, path, cfg.scenes.num_boxes,
-                                                    args.seed, args.chunk, args.greedy)
+                                                    args.seed, args.chunk, args.greedy, args.limit)
             results[dataset_name(path)] = {"file": path, "summary": summary, "episodes": per_episode}
     except (CheckpointError, configlib.ConfigError, EpisodeError) as exc:
         print(f"error: {exc}", file=sys.stderr)

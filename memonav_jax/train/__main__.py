@@ -42,8 +42,10 @@ def main(argv=None) -> int:
         return 2
     run_dir = args.run_dir or f"runs/{cfg.agent.variant}-{time.strftime('%Y%m%d-%H%M%S')}"
 
+    from memonav_jax import parallel
     from memonav_jax.train import job
 
+    parallel.initialize_distributed()
     try:
         job.run(cfg, run_dir, resume=args.resume, tensorboard=not args.no_tensorboard)
     except (CheckpointError, ConfigError) as exc:

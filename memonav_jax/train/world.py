@@ -40,7 +40,7 @@ def pool_seed(run_seed: int, round_index: int, purpose: int = 0) -> int:
     return int(np.random.SeedSequence([run_seed, purpose, round_index]).generate_state(1)[0])
 
 
-def dataset_params(env: NavEnv, path: str, num_boxes: int):
+def dataset_params(env: NavEnv, path: str, num_boxes: int, limit: int | None = None):
     """(episodes, env params) of a JSON episode dataset, its scenes generated (or read from cache).
 
     Raises `episodes.EpisodeError` naming the bad episode when the file does not validate.
@@ -56,7 +56,7 @@ def dataset_params(env: NavEnv, path: str, num_boxes: int):
             cache[scene_id] = scenes.generate_scene(scene_id, num_boxes)
         return cache[scene_id]
 
-    eps = episodes.load_dataset(path, lookup)
+    eps = episodes.load_dataset(path, lookup)[:limit]
     ids = sorted({e.scene_id for e in eps})
     bank = jax.tree_util.tree_map(np.asarray, stack_scenes([cache[i] for i in ids]))
     pool = episodes.build_pool(eps, {sid: k for k, sid in enumerate(ids)}, bank, max(len(e.goals) for e in eps))

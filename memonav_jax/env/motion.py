@@ -1,0 +1,322 @@
+"""Discrete actions through MJX physics: STOP, forward, turn left, turn right, optional noise.
+
+A forward move runs the agent through `mjx.step` so it slides along walls and never ends inside
+an obstacle; turns only change the yaw (the agent is rotationally symmetric).  The pose
+``[x, y, yaw]`` is the whole state: every call builds fresh physics data from it.
+
+How a forward move is made exact in free space and safe at walls (the physics model is a
+private, per-call edit of the scene model; the renderer's model is untouched):
+
+* Obstacles become prisms and the agent a disc.  Every box that reaches the agent's height band
+  ``(0, AGENT_HEIGHT)`` is extruded vertically far beyond the agent, every other box is parked,
+  and the agent's capsule collides as a sphere at its centre.  Physics is then the 2-D problem
+  of `penetration` and the occupancy grid.  This also avoids two gaps of MJX's capsule–box
+  collider: near a vertical box edge it can prefer a face contact and clip it away, and at the
+  corner of a box whose top lies within the capsule's height it can pick a top edge; both
+  report no contact and let the agent walk into the box.
+* A contact skin one substep thick.  MJX's box colliders report contacts only while shapes
+  overlap (geom margins are ignored), so the sphere is inflated by `contact_skin`, a little
+  more than one substep's displacement: contacts appear before the true disc can touch.
+* Velocity-level contacts.  Direct solver parameters make an active contact, within one
+  substep, cancel all but `contact_leak` of the approach velocity and push the sphere out of
+  the skin by `contact_restoring` of its overlap; the damping is calibrated for MJX's soft
+  constraint, so nothing bounces.  All contacts active in a substep are solved together, so the
+  agent slides along a wall (contacts are frictionless) and stops in a wedge.  The restoring
+  push keeps the soft solve from letting the agent creep into a narrow wedge; the leak makes
+  an agent held against a wall rest inside the skin rather than at its edge, where the contact
+  would switch on and off.  The commanded velocity is set again at every substep.
+
+So a move is exact while no obstacle comes within the skin; the disc never comes closer than
+``contact_skin - substep`` (5 mm) to an obstacle; an agent walking into a wall stops between
+5 mm and the skin short of it, and while held there settles ``leak / restoring`` of a substep
+inside the skin (about 7 cm from the wall with the defaults).
+
+Actuation noise (``MotionConfig.noise``) is Gaussian: a simplification of the reference's
+Gaussian-mixture models (REFERENCE.md §2), with their means and standard deviations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from memonav_jax.env.mjx_import import mjx
+from memonav_jax.env.occupancy import AGENT_HEIGHT, AGENT_RADIUS
+from memonav_jax.env.scene import FIRST_OBJECT_SLOT, PARKED_Z, Scene
+
+STOP, FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
+NUM_ACTIONS = 4
+PRISM_HALF_HEIGHT = 2.0  # metres: prism edges stay far above and below the agent
+SKIN_SLACK_M = 0.005  # contact skin beyond one substep's displacement
+FAR = 1e6  # distance reported for boxes that cannot block the agent
+
+
+@dataclasses.dataclass(frozen=True)
+class MotionConfig:
+    """Settings of the discrete actions.
+
+    forward_m / turn_deg: nominal forward step (metres) and turn (degrees), used without noise.
+    substeps: physics steps per forward action.  The contact skin (`contact_skin`), and so how
+      far short of a wall a head-on move may stop, is one substep's displacement plus 5 mm;
+      each substep costs one `mjx.step`.
+    contact_impedance: constant solver impedance ``d`` of agent–obstacle contacts, in (0, 1);
+      the closer to 1 the less a narrow wedge of two contacts lets the agent creep in, but
+      above ~0.999 float32 solves lose accuracy (the contact gets too stiff).
+    contact_restoring: fraction of its overlap with the skin by which a contact pushes the
+      agent back out per substep; bounds any creep into wedges.
+    contact_leak: fraction of the approach velocity a contact lets through per substep.  With
+      the restoring push it makes an agent held against a wall rest ``leak / restoring`` of a
+      substep inside the skin, away from the skin's edge where the contact would flicker.
+    noise: sample actuation noise.  Then a forward step is ``noise_forward_mean_m`` ±
+      ``noise_forward_std_m`` ahead and ``noise_lateral_mean_m`` ± ``noise_lateral_std_m`` to the
+      left, and turns are ``noise_left_mean_deg`` ± ``noise_left_std_deg`` (left) and
+      ``noise_right_mean_deg`` ± ``noise_right_std_deg`` (right); all Gaussian.
+    """
+
+    forward_m: float = 0.25
+    turn_deg: float = 10.0
+    substeps: int = 3
+    contact_impedance: float = 0.999
+    contact_restoring: float = 0.05
+    contact_leak: float = 0.0
+    noise: bool = False
+    noise_forward_mean_m: float = 0.245
+    noise_forward_std_m: float = 0.004
+    noise_lateral_mean_m: float = 0.002
+    noise_lateral_std_m: float = 0.002
+    noise_left_mean_deg: float = 11.3
+    noise_left_std_deg: float = 0.3
+    noise_right_mean_deg: float = 11.1
+    noise_right_std_deg: float = 0.5
+
+    def __post_init__(self):
+        _require(self.forward_m > 0, f"forward_m must be positive, got {self.forward_m}")
+        _require(0 < self.turn_deg < 180, f"turn_deg must be in (0, 180), got {self.turn_deg}")
+        _require(isinstance(self.substeps, int) and self.substeps >= 1,
+                 f"substeps must be an int >= 1, got {self.substeps!r}")
+        _require(0 < self.contact_impedance < 1,
+                 f"contact_impedance must be in (0, 1), got {self.contact_impedance}")
+        _require(0 <= self.contact_restoring <= 1,
+                 f"contact_restoring must be in [0, 1], got {self.contact_restoring}")
+        _require(0 <= self.contact_leak < 1, f"contact_leak must be in [0, 1), got {self.contact_leak}")
+        stds = {k: v for k, v in dataclasses.asdict(self).items() if k.endswith("_std_m") or k.endswith("_std_deg")}
+        for name, value in stds.items():
+            _require(value >= 0, f"{name} must be >= 0, got {value}")
+
+    def largest_step_m(self) -> float:
+        """An upper bound on one forward step's length (metres), noise included (4 std)."""
+        if not self.noise:
+            return self.forward_m
+        ahead = abs(self.noise_forward_mean_m) + 4 * self.noise_forward_std_m
+        aside = abs(self.noise_lateral_mean_m) + 4 * self.noise_lateral_std_m
+        return math.hypot(ahead, aside)
+
+
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+def default_config() -> MotionConfig:
+    """The nominal, noise-free actions of the paper: 0.25 m forward, 10° turns."""
+    return MotionConfig()
+
+
+def wrap_angle(angle: jax.Array) -> jax.Array:
+    """Angles (...) in radians wrapped to (−π, π]; angles already in range are returned as is."""
+    in_range = (angle > -jnp.pi) & (angle <= jnp.pi)
+    return jnp.where(in_range, angle, jnp.pi - jnp.mod(jnp.pi - angle, 2 * jnp.pi))
+
+
+def action_delta(action: jax.Array, key: jax.Array, cfg: MotionConfig) -> jax.Array:
+    """(3,) commanded [ahead m, left m, yaw rad] of one action () int32 in the agent's frame.
+
+    Actions outside 0..NUM_ACTIONS-1 act as STOP.  `key` is used only when ``cfg.noise``.
+    """
+    if cfg.noise:
+        z = jax.random.normal(key, (3,))
+        ahead = cfg.noise_forward_mean_m + cfg.noise_forward_std_m * z[0]
+        left = cfg.noise_lateral_mean_m + cfg.noise_lateral_std_m * z[1]
+        turn_left = jnp.deg2rad(cfg.noise_left_mean_deg + cfg.noise_left_std_deg * z[2])
+        turn_right = jnp.deg2rad(cfg.noise_right_mean_deg + cfg.noise_right_std_deg * z[2])
+    else:
+        ahead, left = jnp.float32(cfg.forward_m), jnp.float32(0.0)
+        turn_left = turn_right = jnp.deg2rad(jnp.float32(cfg.turn_deg))
+    zero = jnp.zeros_like(ahead)
+    table = jnp.stack([
+        jnp.stack([zero, zero, zero]),
+        jnp.stack([ahead, left, zero]),
+        jnp.stack([zero, zero, turn_left]),
+        jnp.stack([zero, zero, -turn_right]),
+    ]).astype(jnp.float32)
+    valid = (action >= 0) & (action < NUM_ACTIONS)
+    return table[jnp.where(valid, action, STOP)]
+
+
+def obstacle_prisms(model: mjx.Model) -> mjx.Model:
+    """`model` with its boxes turned into the physics obstacles of `move`.
+
+    A box that reaches the agent's height band (top > 0, bottom < AGENT_HEIGHT) keeps its
+    footprint and becomes a prism centred on the band, PRISM_HALF_HEIGHT high on each side;
+    every other box (parked slots, boxes above the agent) is moved to PARKED_Z.
+    """
+    boxes = np.nonzero(np.asarray(model.geom_type) == mujoco.mjtGeom.mjGEOM_BOX)[0]
+    pos, size = model.geom_pos[boxes], model.geom_size[boxes]
+    blocks = (pos[:, 2] + size[:, 2] > 0.0) & (pos[:, 2] - size[:, 2] < AGENT_HEIGHT)
+    prism_pos = pos.at[:, 2].set(jnp.where(blocks, AGENT_HEIGHT / 2, PARKED_Z))
+    prism_size = size.at[:, 2].set(jnp.where(blocks, PRISM_HALF_HEIGHT, size[:, 2]))
+    return model.replace(
+        geom_pos=model.geom_pos.at[boxes].set(prism_pos),
+        geom_size=model.geom_size.at[boxes].set(prism_size),
+        geom_rbound=model.geom_rbound.at[boxes].set(jnp.linalg.norm(prism_size, axis=-1)),
+        geom_aabb=model.geom_aabb.at[boxes, 3:].set(prism_size),
+    )
+
+
+def sphere_agent(model: mjx.Model, skin: float) -> mjx.Model:
+    """`model` with the agent's capsule colliding as a sphere at the capsule centre, its radius
+    the capsule's plus `skin` metres."""
+    geom_type = np.asarray(model.geom_type).copy()
+    agent = np.nonzero((np.asarray(model.geom_bodyid) != 0) & (geom_type == mujoco.mjtGeom.mjGEOM_CAPSULE))[0]
+    geom_type[agent] = mujoco.mjtGeom.mjGEOM_SPHERE
+    radius = model.geom_size[agent, 0] + skin
+    return model.replace(geom_type=geom_type, geom_size=model.geom_size.at[agent, 0].set(radius),
+                         geom_rbound=model.geom_rbound.at[agent].set(radius))
+
+
+def velocity_contacts(model: mjx.Model, impedance: float, restoring: float, leak: float) -> mjx.Model:
+    """`model` whose contacts, per timestep ``h``, cancel all but the fraction `leak` of the
+    agent's approach velocity and push it out of the skin by the fraction `restoring` of the
+    overlap.
+
+    MJX's soft contact achieves the fraction ``d_eff = 1 / (1 + (1 - d) / d * invweight0 *
+    mass)`` of what the solver asks for, for the agent body on slide joints (constant impedance
+    ``d``, solimp ``(d, d, ...)``).  Direct solref then sets damping ``b = (1 - leak) / (d_eff h)``
+    and stiffness ``k = restoring / (d_eff h²)`` (MJX divides solref by ``d`` and ``d²``).
+    """
+    agent_body = _agent_body(model)
+    h = model.opt.timestep
+    inverse_mass = model.body_invweight0[agent_body, 0] * model.body_mass[agent_body]
+    d_eff = 1.0 / (1.0 + (1.0 - impedance) / impedance * inverse_mass)
+    solref = jnp.stack([-impedance**2 * restoring / (d_eff * h * h), -impedance * (1.0 - leak) / (d_eff * h)])
+    solimp = jnp.array([impedance, impedance, 0.001, 0.5, 2.0])
+    ngeom = model.geom_solref.shape[0]
+    return model.replace(
+        geom_solref=jnp.broadcast_to(solref, (ngeom, 2)).astype(model.geom_solref.dtype),
+        geom_solimp=jnp.broadcast_to(solimp, (ngeom, 5)).astype(model.geom_solimp.dtype),
+    )
+
+
+def _agent_body(model: mjx.Model) -> int:
+    """Index of the one body that carries joints (the agent)."""
+    bodies = np.unique(np.asarray(model.jnt_bodyid))
+    if len(bodies) != 1:
+        raise ValueError(f"move needs exactly one jointed body (the agent); the model has joints on bodies {bodies}")
+    return int(bodies[0])
+
+
+def contact_skin(cfg: MotionConfig) -> float:
+    """Metres by which the agent's collision sphere is inflated: one substep plus SKIN_SLACK_M."""
+    return cfg.largest_step_m() / cfg.substeps + SKIN_SLACK_M
+
+
+def physics_model(model: mjx.Model, cfg: MotionConfig) -> mjx.Model:
+    """The model `translate` steps: obstacle prisms, inflated sphere agent, velocity contacts."""
+    prisms = sphere_agent(obstacle_prisms(model), contact_skin(cfg))
+    return velocity_contacts(prisms, cfg.contact_impedance, cfg.contact_restoring, cfg.contact_leak)
+
+
+def translate(model: mjx.Model, pose: jax.Array, displacement: jax.Array, cfg: MotionConfig) -> jax.Array:
+    """(2,) agent position after trying to move by `displacement` (2,) from `pose` (3,).
+
+    Runs ``cfg.substeps`` steps of `physics_model` at the velocity that covers the displacement.
+    """
+    physics = physics_model(model, cfg)
+    h = physics.opt.timestep
+    velocity = jnp.concatenate([displacement / (cfg.substeps * h), jnp.zeros((1,), displacement.dtype)])
+
+    def substep(data, _):
+        return mjx.step(physics, data.replace(qvel=velocity)), None
+
+    data = mjx.make_data(physics).replace(qpos=pose)
+    data, _ = jax.lax.scan(substep, data, None, length=cfg.substeps)
+    return data.qpos[:2]
+
+
+def move(model: mjx.Model, pose: jax.Array, action: jax.Array, key: jax.Array,
+         cfg: MotionConfig = MotionConfig()) -> jax.Array:
+    """(3,) pose [x, y, yaw] after one discrete action.
+
+    model: the scene's `mjx.Model` (from `mjx_model.scene_model`; agent on slide x, slide y,
+      hinge yaw).  pose: (3,) float32 [x m, y m, yaw rad].  action: () int32, STOP (0),
+      FORWARD (1), TURN_LEFT (2, +yaw), TURN_RIGHT (3); others act as STOP.  key: PRNG key,
+      used only with ``cfg.noise``.  Yaw is returned wrapped to (−π, π].  Jittable with ``cfg``
+      static (``jax.jit(move, static_argnames="cfg")``) and vmappable, also over a batched
+      model (see `move_batch`).
+    """
+    pose = jnp.asarray(pose, jnp.float32)
+    _check_inputs(model, pose)
+    delta = action_delta(action, key, cfg)
+    cos, sin = jnp.cos(pose[2]), jnp.sin(pose[2])
+    displacement = jnp.stack([cos * delta[0] - sin * delta[1], sin * delta[0] + cos * delta[1]])
+    moved = translate(model, pose, displacement, cfg)
+    xy = jnp.where(action == FORWARD, moved, pose[:2])
+    yaw = wrap_angle(pose[2] + delta[2])
+    return jnp.concatenate([xy, yaw[None]])
+
+
+def move_batch(model: mjx.Model, poses: jax.Array, actions: jax.Array, keys: jax.Array,
+               cfg: MotionConfig = MotionConfig()) -> jax.Array:
+    """(N, 3) poses after one action per env: `move` vmapped over N envs.
+
+    model: a batched model from `mjx_model.batched_scene_model` (every array field with a
+    leading N) or a single scene's model (shared by all envs).  poses (N, 3), actions (N,) int32,
+    keys (N, 2) or (N,) typed PRNG keys.
+    """
+    axes = 0 if model.geom_pos.ndim == 3 else None
+    return jax.vmap(move, in_axes=(axes, 0, 0, 0, None))(model, poses, actions, keys, cfg)
+
+
+def _check_inputs(model: mjx.Model, pose: jax.Array) -> None:
+    if model.nq != 3:
+        raise ValueError(f"move needs the agent's planar joints (nq == 3: slide x, slide y, hinge yaw); the model has "
+                         f"nq == {model.nq}. Build it with mjx_model.build_template / scene_model.")
+    if pose.shape != (3,):
+        raise ValueError(f"pose must have shape (3,) [x, y, yaw], got {pose.shape}; vmap move (or use move_batch) "
+                         f"for batches")
+
+
+def box_footprint_distances(scene: Scene, xy: jax.Array) -> jax.Array:
+    """(B,) signed 2-D distance (metres) from point `xy` (2,) to each box's yawed footprint.
+
+    Negative inside a footprint.  Boxes that cannot block the agent (invalid, floor and ceiling
+    slots, or not reaching the height band (0, AGENT_HEIGHT)) get FAR.
+    """
+    center = jnp.asarray(scene.box_center, jnp.float32)
+    half = jnp.asarray(scene.box_half, jnp.float32)
+    yaw = jnp.asarray(scene.box_yaw, jnp.float32)
+    dx, dy = xy[0] - center[:, 0], xy[1] - center[:, 1]
+    local_x = jnp.cos(yaw) * dx + jnp.sin(yaw) * dy
+    local_y = -jnp.sin(yaw) * dx + jnp.cos(yaw) * dy
+    qx, qy = jnp.abs(local_x) - half[:, 0], jnp.abs(local_y) - half[:, 1]
+    outside = jnp.hypot(jnp.maximum(qx, 0.0), jnp.maximum(qy, 0.0))
+    inside = jnp.minimum(jnp.maximum(qx, qy), 0.0)
+    in_band = (center[:, 2] + half[:, 2] > 0.0) & (center[:, 2] - half[:, 2] < AGENT_HEIGHT)
+    obstacle = jnp.asarray(scene.box_valid) & in_band & (jnp.arange(center.shape[0]) >= FIRST_OBJECT_SLOT)
+    return jnp.where(obstacle, outside + inside, FAR)
+
+
+def penetration(scene: Scene, pose: jax.Array) -> jax.Array:
+    """() float32 signed distance from the agent's capsule at `pose` (3,) to the nearest obstacle.
+
+    The capsule is a vertical cylinder of AGENT_RADIUS in 2-D; negative means inside an
+    obstacle.  Obstacles are as in `box_footprint_distances` (the same rule as the occupancy
+    grid).  Vmap it for batches.
+    """
+    pose = jnp.asarray(pose, jnp.float32)
+    return jnp.min(box_footprint_distances(scene, pose[:2])) - AGENT_RADIUS

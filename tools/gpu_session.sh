@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# One GPU session: env benchmark, training benchmark, a short MemoNav run, and evaluation timing.
+# Usage on the device:  OUT=/path bash tools/gpu_session.sh      (SMALL=1 for a CPU dry run)
+# Each step has its own time limit so the whole session fits one 10-minute command.
+set -u
+OUT=${OUT:-/tmp/gpu_out}
+mkdir -p "$OUT"
+small=${SMALL:-0}
+log() { echo "[$(date +%H:%M:%S)] $*" | tee -a "$OUT/timings.txt"; }
+python3 -c "import jax; print(jax.devices())" > "$OUT/timings.txt" 2>&1
+if [ "$small" = 1 ]; then
+  ENV_ARGS="--batch 8 --height 8 --width 32 --steps 2"
+  TRAIN_CFG="configs/quick.yaml"; TRAIN_ARGS="--updates 1"; RUN_OVR="bc.updates=2 ppo.updates=2 pretrain.steps=2"
+  EVAL_OVR="--limit 8 scenes.num_boxes=64"; T_ENV=300; T_BENCH=600; T_RUN=900; T_EVAL=600
+else
+  ENV_ARGS="--batch 4096 --steps 20"
+  TRAIN_CFG="configs/memonav.yaml"; TRAIN_ARGS="--updates 3 agent.compute_dtype=bfloat16"
+  RUN_OVR="agent.compute_dtype=bfloat16 pretrain.steps=300 bc.updates=120 ppo.updates=40 eval.every=100000 run.log_every=5 run.checkpoint_every=1000"
+  EVAL_OVR=""; T_ENV=${T_ENV:-110}; T_BENCH=${T_BENCH:-150}; T_RUN=${T_RUN:-230}; T_EVAL=${T_EVAL:-70}
+fi
+log "bench_env"
+timeout $T_ENV python3 tools/bench_env.py $ENV_ARGS > "$OUT/bench_env.jsonl" 2> "$OUT/bench_env.err"
+log "bench_env rc=$?"
+timeout $T_BENCH python3 tools/bench_train.py --config $TRAIN_CFG $TRAIN_ARGS > "$OUT/bench_train.jsonl" 2>> "$OUT/bench_env.err"
+log "bench_train rc=$?"
+timeout $T_RUN python3 -m memonav_jax.train --config $TRAIN_CFG --run-dir /tmp/run_gpu --no-tensorboard $RUN_OVR > "$OUT/train_log.txt" 2>&1
+log "train rc=$?"
+cp /tmp/run_gpu/metrics.jsonl "$OUT/metrics.jsonl" 2>/dev/null
+for set in val_1goal_hard val_4goal; do
+  start=$(date +%s.%N)
+  timeout $T_EVAL python3 -m memonav_jax.evaluate --checkpoint /tmp/run_gpu --episodes data/episodes/$set.json \
+      --noise --out "$OUT/eval_$set.json" $EVAL_OVR >> "$OUT/train_log.txt" 2>&1
+  rc=$?; end=$(date +%s.%N)
+  log "evaluate $set rc=$rc seconds=$(python3 -c "print(round($end-$start,1))")"
+done
+tail -c 20000 "$OUT/train_log.txt" > "$OUT/train_tail.txt"; rm -f "$OUT/train_log.txt"
