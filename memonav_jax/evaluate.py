@@ -78,7 +78,7 @@ def evaluate_dataset(actor, variables, loc_variables, path: str, num_boxes: int,
     summary = metrics.summarise(batch)
     summary["nodes"] = float(res["nodes"].mean())
     summary["forgotten_nodes"] = float(res["forgotten"].mean())
-    per_episode = [{"episode_id": int(getattr(e, "episode_id", i)), "scene_id": int(e.scene_id),
+    per_episode = [{"episode_id": str(e.episode_id), "scene_id": int(e.scene_id),
                     **{k: float(res[k][i]) for k in ("success", "spl", "progress", "ppl", "reference_ppl",
                                                       "path_length", "steps", "nodes", "forgotten")}}
                    for i, e in enumerate(eps)]

@@ -15,8 +15,8 @@ if [ "$small" = 1 ]; then
 else
   ENV_ARGS="--batch 4096 --steps 20"
   TRAIN_CFG="configs/memonav.yaml"; TRAIN_ARGS="--updates 3 agent.compute_dtype=bfloat16"
-  RUN_OVR="agent.compute_dtype=bfloat16 pretrain.steps=300 bc.updates=120 ppo.updates=40 eval.every=100000 run.log_every=5 run.checkpoint_every=1000"
-  EVAL_OVR=""; T_ENV=${T_ENV:-110}; T_BENCH=${T_BENCH:-150}; T_RUN=${T_RUN:-230}; T_EVAL=${T_EVAL:-70}
+  RUN_OVR="agent.compute_dtype=bfloat16 pretrain.steps=300 bc.updates=120 ppo.updates=40 eval.every=100000 run.log_every=5 run.checkpoint_every=20"
+  EVAL_OVR=""; T_ENV=${T_ENV:-100}; T_BENCH=${T_BENCH:-130}; T_RUN=${T_RUN:-230}; T_EVAL=${T_EVAL:-55}
 fi
 log "bench_env"
 timeout $T_ENV python3 tools/bench_env.py $ENV_ARGS > "$OUT/bench_env.jsonl" 2> "$OUT/bench_env.err"
