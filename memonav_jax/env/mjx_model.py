@@ -35,9 +35,11 @@ class PhysicsOptions:
     """Solver settings of the template (see docs/PERFORMANCE.md for their cost).
 
     timestep: seconds per physics substep.
-    iterations / ls_iterations: constraint-solver and line-search iterations.
-    margin: contact detection distance (metres) around the agent capsule, so contacts
-      exist before the capsule touches a wall and the solver can stop it in time.
+    iterations / ls_iterations: constraint-solver and line-search iterations.  `motion` needs
+      4: with 2 the solve of several simultaneous contacts (a wedge) lets the agent in.
+    margin: contact detection distance (metres) around the agent capsule.  MJX's capsule- and
+      sphere–box colliders ignore it (they report contacts only while shapes overlap), so
+      `motion` inflates its collision sphere by a contact skin instead.
     """
 
     timestep: float = 0.05

@@ -14,6 +14,9 @@ private, per-call edit of the scene model; the renderer's model is untouched):
   collider: near a vertical box edge it can prefer a face contact and clip it away, and at the
   corner of a box whose top lies within the capsule's height it can pick a top edge; both
   report no contact and let the agent walk into the box.
+* Only the nearest boxes.  The physics holds the `MotionConfig.nearest_boxes` obstacle prisms
+  nearest to the agent at the start of the move (a small template of that many box slots), so
+  collision cost does not grow with the scene's box count; all of them with None.
 * A contact skin one substep thick.  MJX's box colliders report contacts only while shapes
   overlap (geom margins are ignored), so the sphere is inflated by `contact_skin`, a little
   more than one substep's displacement: contacts appear before the true disc can touch.
@@ -38,6 +41,7 @@ Gaussian-mixture models (REFERENCE.md §2), with their means and standard deviat
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -45,6 +49,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from memonav_jax.env import mjx_model
 from memonav_jax.env.mjx_import import mjx
 from memonav_jax.env.occupancy import AGENT_HEIGHT, AGENT_RADIUS
 from memonav_jax.env.scene import FIRST_OBJECT_SLOT, PARKED_Z, Scene
@@ -72,6 +77,11 @@ class MotionConfig:
     contact_leak: fraction of the approach velocity a contact lets through per substep.  With
       the restoring push it makes an agent held against a wall rest ``leak / restoring`` of a
       substep inside the skin, away from the skin's edge where the contact would flicker.
+    nearest_boxes: how many obstacle boxes, the nearest to the agent at the start of a move,
+      the physics holds (collision cost grows with it); None holds all of the model's geoms,
+      which a user's MJCF scene with non-box obstacles needs.  Boxes beyond the nearest this
+      many are ignored for the move: keep it above the number of boxes that can lie within
+      ``forward + skin`` (about 0.35 m) of the agent's disc.
     noise: sample actuation noise.  Then a forward step is ``noise_forward_mean_m`` ±
       ``noise_forward_std_m`` ahead and ``noise_lateral_mean_m`` ± ``noise_lateral_std_m`` to the
       left, and turns are ``noise_left_mean_deg`` ± ``noise_left_std_deg`` (left) and
@@ -83,7 +93,8 @@ class MotionConfig:
     substeps: int = 3
     contact_impedance: float = 0.999
     contact_restoring: float = 0.05
-    contact_leak: float = 0.0
+    contact_leak: float = 0.01
+    nearest_boxes: int | None = 8
     noise: bool = False
     noise_forward_mean_m: float = 0.245
     noise_forward_std_m: float = 0.004
@@ -104,6 +115,8 @@ class MotionConfig:
         _require(0 <= self.contact_restoring <= 1,
                  f"contact_restoring must be in [0, 1], got {self.contact_restoring}")
         _require(0 <= self.contact_leak < 1, f"contact_leak must be in [0, 1), got {self.contact_leak}")
+        _require(self.nearest_boxes is None or (isinstance(self.nearest_boxes, int) and self.nearest_boxes >= 1),
+                 f"nearest_boxes must be None (all boxes) or an int >= 1, got {self.nearest_boxes!r}")
         stds = {k: v for k, v in dataclasses.asdict(self).items() if k.endswith("_std_m") or k.endswith("_std_deg")}
         for name, value in stds.items():
             _require(value >= 0, f"{name} must be >= 0, got {value}")
@@ -163,30 +176,71 @@ def obstacle_prisms(model: mjx.Model) -> mjx.Model:
 
     A box that reaches the agent's height band (top > 0, bottom < AGENT_HEIGHT) keeps its
     footprint and becomes a prism centred on the band, PRISM_HALF_HEIGHT high on each side;
-    every other box (parked slots, boxes above the agent) is moved to PARKED_Z.
+    every other box (parked slots, boxes above the agent) is moved to PARKED_Z.  Boxes are
+    those of the world body that the agent collides with, rotated about z only (as in `Scene`).
     """
-    boxes = np.nonzero(np.asarray(model.geom_type) == mujoco.mjtGeom.mjGEOM_BOX)[0]
+    boxes = _box_ids(model)
     pos, size = model.geom_pos[boxes], model.geom_size[boxes]
     blocks = (pos[:, 2] + size[:, 2] > 0.0) & (pos[:, 2] - size[:, 2] < AGENT_HEIGHT)
     prism_pos = pos.at[:, 2].set(jnp.where(blocks, AGENT_HEIGHT / 2, PARKED_Z))
     prism_size = size.at[:, 2].set(jnp.where(blocks, PRISM_HALF_HEIGHT, size[:, 2]))
+    return _set_boxes(model, boxes, prism_pos, model.geom_quat[boxes], prism_size)
+
+
+def nearest_prisms(prisms: mjx.Model, xy: jax.Array, count: int) -> mjx.Model:
+    """A small physics model holding the `count` colliding prisms of `prisms` nearest to `xy` (2,).
+
+    `prisms` comes from `obstacle_prisms`.  The small model is `mjx_model`'s template with
+    ``count`` box slots (cached per size and solver iterations) and the timestep of `prisms`;
+    nearness is the 2-D distance from `xy` to each prism's yawed footprint (parked boxes last).
+    """
+    boxes = _box_ids(prisms)
+    pos, quat, size = prisms.geom_pos[boxes], prisms.geom_quat[boxes], prisms.geom_size[boxes]
+    yaw = 2.0 * jnp.arctan2(quat[:, 3], quat[:, 0])
+    distance = _footprint_distances(xy, pos[:, :2], size[:, :2], yaw)
+    distance = jnp.where(pos[:, 2] > PARKED_Z / 2, distance, FAR)
+    nearest = jax.lax.top_k(-distance, count)[1]
+    small = _small_template(count, prisms.opt.iterations, prisms.opt.ls_iterations)
+    small = small.replace(opt=small.opt.replace(timestep=prisms.opt.timestep))
+    return _set_boxes(small, _box_ids(small), pos[nearest], quat[nearest], size[nearest])
+
+
+def _box_ids(model: mjx.Model) -> np.ndarray:
+    """Static indices of the boxes the agent can collide with."""
+    colliding = (np.asarray(model.geom_conaffinity) != 0) & (np.asarray(model.geom_bodyid) == 0)
+    return np.nonzero(colliding & (np.asarray(model.geom_type) == mujoco.mjtGeom.mjGEOM_BOX))[0]
+
+
+def _set_boxes(model: mjx.Model, boxes: np.ndarray, pos, quat, size) -> mjx.Model:
     return model.replace(
-        geom_pos=model.geom_pos.at[boxes].set(prism_pos),
-        geom_size=model.geom_size.at[boxes].set(prism_size),
-        geom_rbound=model.geom_rbound.at[boxes].set(jnp.linalg.norm(prism_size, axis=-1)),
-        geom_aabb=model.geom_aabb.at[boxes, 3:].set(prism_size),
+        geom_pos=model.geom_pos.at[boxes].set(pos),
+        geom_quat=model.geom_quat.at[boxes].set(quat),
+        geom_size=model.geom_size.at[boxes].set(size),
+        geom_rbound=model.geom_rbound.at[boxes].set(jnp.linalg.norm(size, axis=-1)),
+        geom_aabb=model.geom_aabb.at[boxes, 3:].set(size),
     )
 
 
-def sphere_agent(model: mjx.Model, skin: float) -> mjx.Model:
-    """`model` with the agent's capsule colliding as a sphere at the capsule centre, its radius
-    the capsule's plus `skin` metres."""
+@functools.lru_cache(maxsize=None)
+def _small_template(count: int, iterations: int, ls_iterations: int) -> mjx.Model:
+    physics = mjx_model.PhysicsOptions(iterations=iterations, ls_iterations=ls_iterations)
+    with jax.ensure_compile_time_eval():  # concrete arrays even when first called under jit
+        return mjx_model.put_template(count + FIRST_OBJECT_SLOT, physics)[1]
+
+
+def sphere_agent(model: mjx.Model, radius: jax.Array) -> mjx.Model:
+    """`model` with the agent's capsule colliding as a sphere of `radius` at the capsule centre."""
     geom_type = np.asarray(model.geom_type).copy()
-    agent = np.nonzero((np.asarray(model.geom_bodyid) != 0) & (geom_type == mujoco.mjtGeom.mjGEOM_CAPSULE))[0]
+    agent = _agent_geoms(model)
     geom_type[agent] = mujoco.mjtGeom.mjGEOM_SPHERE
-    radius = model.geom_size[agent, 0] + skin
     return model.replace(geom_type=geom_type, geom_size=model.geom_size.at[agent, 0].set(radius),
                          geom_rbound=model.geom_rbound.at[agent].set(radius))
+
+
+def _agent_geoms(model: mjx.Model) -> np.ndarray:
+    """Static indices of the agent's capsule geoms (capsules on a body other than the world)."""
+    capsule = np.asarray(model.geom_type) == mujoco.mjtGeom.mjGEOM_CAPSULE
+    return np.nonzero(capsule & (np.asarray(model.geom_bodyid) != 0))[0]
 
 
 def velocity_contacts(model: mjx.Model, impedance: float, restoring: float, leak: float) -> mjx.Model:
@@ -225,10 +279,18 @@ def contact_skin(cfg: MotionConfig) -> float:
     return cfg.largest_step_m() / cfg.substeps + SKIN_SLACK_M
 
 
-def physics_model(model: mjx.Model, cfg: MotionConfig) -> mjx.Model:
-    """The model `translate` steps: obstacle prisms, inflated sphere agent, velocity contacts."""
-    prisms = sphere_agent(obstacle_prisms(model), contact_skin(cfg))
-    return velocity_contacts(prisms, cfg.contact_impedance, cfg.contact_restoring, cfg.contact_leak)
+def physics_model(model: mjx.Model, pose: jax.Array, cfg: MotionConfig) -> mjx.Model:
+    """The model `translate` steps from `pose` (3,): obstacle prisms (only the
+    ``cfg.nearest_boxes`` nearest, if set), the inflated sphere agent, velocity contacts."""
+    agent = _agent_geoms(model)
+    if agent.size != 1:
+        raise ValueError(f"move needs exactly one agent capsule (mjx_model.add_agent); the model has {agent.size}")
+    radius = model.geom_size[agent[0], 0] + contact_skin(cfg)
+    physics = obstacle_prisms(model)
+    if cfg.nearest_boxes is not None and cfg.nearest_boxes < _box_ids(physics).size:
+        physics = nearest_prisms(physics, pose[:2], cfg.nearest_boxes)
+    physics = sphere_agent(physics, radius)
+    return velocity_contacts(physics, cfg.contact_impedance, cfg.contact_restoring, cfg.contact_leak)
 
 
 def translate(model: mjx.Model, pose: jax.Array, displacement: jax.Array, cfg: MotionConfig) -> jax.Array:
@@ -236,7 +298,7 @@ def translate(model: mjx.Model, pose: jax.Array, displacement: jax.Array, cfg: M
 
     Runs ``cfg.substeps`` steps of `physics_model` at the velocity that covers the displacement.
     """
-    physics = physics_model(model, cfg)
+    physics = physics_model(model, pose, cfg)
     h = physics.opt.timestep
     velocity = jnp.concatenate([displacement / (cfg.substeps * h), jnp.zeros((1,), displacement.dtype)])
 
@@ -299,16 +361,20 @@ def box_footprint_distances(scene: Scene, xy: jax.Array) -> jax.Array:
     """
     center = jnp.asarray(scene.box_center, jnp.float32)
     half = jnp.asarray(scene.box_half, jnp.float32)
-    yaw = jnp.asarray(scene.box_yaw, jnp.float32)
+    distance = _footprint_distances(xy, center[:, :2], half[:, :2], jnp.asarray(scene.box_yaw, jnp.float32))
+    in_band = (center[:, 2] + half[:, 2] > 0.0) & (center[:, 2] - half[:, 2] < AGENT_HEIGHT)
+    obstacle = jnp.asarray(scene.box_valid) & in_band & (jnp.arange(center.shape[0]) >= FIRST_OBJECT_SLOT)
+    return jnp.where(obstacle, distance, FAR)
+
+
+def _footprint_distances(xy, center, half, yaw):
+    """(B,) signed distance from `xy` (2,) to rectangles of `center` (B, 2), `half` (B, 2), `yaw` (B,)."""
     dx, dy = xy[0] - center[:, 0], xy[1] - center[:, 1]
     local_x = jnp.cos(yaw) * dx + jnp.sin(yaw) * dy
     local_y = -jnp.sin(yaw) * dx + jnp.cos(yaw) * dy
     qx, qy = jnp.abs(local_x) - half[:, 0], jnp.abs(local_y) - half[:, 1]
     outside = jnp.hypot(jnp.maximum(qx, 0.0), jnp.maximum(qy, 0.0))
-    inside = jnp.minimum(jnp.maximum(qx, qy), 0.0)
-    in_band = (center[:, 2] + half[:, 2] > 0.0) & (center[:, 2] - half[:, 2] < AGENT_HEIGHT)
-    obstacle = jnp.asarray(scene.box_valid) & in_band & (jnp.arange(center.shape[0]) >= FIRST_OBJECT_SLOT)
-    return jnp.where(obstacle, outside + inside, FAR)
+    return outside + jnp.minimum(jnp.maximum(qx, qy), 0.0)
 
 
 def penetration(scene: Scene, pose: jax.Array) -> jax.Array:
