@@ -31,6 +31,7 @@ def parse_args(argv):
     p.add_argument("--greedy", action="store_true", help="argmax actions (default: sampled, as the paper)")
     p.add_argument("--noise", action="store_true", help="actuation noise on (the paper's protocol)")
     p.add_argument("--seed", type=int, default=1, help="evaluation seed (default 1, as the reference)")
+    p.add_argument("--devices", type=int, default=0, help="devices to shard episodes over (0 = all visible)")
     p.add_argument("--limit", type=int, help="evaluate only the first N episodes of each dataset")
     p.add_argument("--chunk", type=int, default=1024, help="episodes run at once (lower it to save memory)")
     p.add_argument("--out", required=True, help="output JSON file")
@@ -61,7 +62,7 @@ def dataset_name(path: str) -> str:
 
 
 def evaluate_dataset(actor, variables, loc_variables, path: str, num_boxes: int, seed: int, chunk: int,
-                     greedy: bool, limit: int | None = None) -> tuple[dict, list[dict]]:
+                     greedy: bool, limit: int | None = None, mesh=None) -> tuple[dict, list[dict]]:
     """(summary, per-episode records) of one dataset file (its first `limit` episodes if given)."""
     from memonav_jax.evaluation import evaluate_pool
     from memonav_jax.train import world
@@ -69,7 +70,7 @@ def evaluate_dataset(actor, variables, loc_variables, path: str, num_boxes: int,
     eps, params = world.dataset_params(actor.env, path, num_boxes, limit=limit)
     bar = tqdm(total=len(eps), desc=dataset_name(path), unit="ep")
     res = evaluate_pool(actor, variables, loc_variables, params, jax.random.PRNGKey(seed), chunk=chunk,
-                        greedy=greedy, progress=bar.update)
+                        greedy=greedy, progress=bar.update, mesh=mesh)
     bar.close()
     pool = jax.device_get(params.pool)
     batch = metrics.EpisodeBatch(num_goals=np.asarray(pool.num_goals), goals_reached=res["goals_reached"],
@@ -87,8 +88,9 @@ def evaluate_dataset(actor, variables, loc_variables, path: str, num_boxes: int,
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    from memonav_jax import configlib
+    from memonav_jax import configlib, parallel
     from memonav_jax.env.episodes import EpisodeError
+    from memonav_jax.train.rollout import Actor
     from memonav_jax.train.checkpoint import CheckpointError
     from memonav_jax.train.restore import load_policy
 
@@ -98,12 +100,16 @@ def main(argv=None) -> int:
             return 2
     try:
         cfg, actor, variables, loc_variables = load_policy(args.checkpoint, args.step, evaluation_overrides(args))
+        mesh = parallel.make_mesh(args.devices)
+        if mesh.size > 1:
+            actor = Actor(actor.env, actor.cfg, mesh=mesh)
         results = {}
         for path in args.episodes:
             summary, per_episode = evaluate_dataset(actor, variables, loc_variables, path, cfg.scenes.num_boxes,
-                                                    args.seed, args.chunk, args.greedy, args.limit)
+                                                    args.seed, args.chunk, args.greedy, args.limit,
+                                                    mesh if mesh.size > 1 else None)
             results[dataset_name(path)] = {"file": path, "summary": summary, "episodes": per_episode}
-    except (CheckpointError, configlib.ConfigError, EpisodeError) as exc:
+    except (CheckpointError, configlib.ConfigError, EpisodeError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out = {"checkpoint": str(args.checkpoint), "seed": args.seed, "greedy": args.greedy, "noise": args.noise,

@@ -63,23 +63,34 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
 
 
 def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams, key, chunk: int = 1024,
-                  greedy: bool = False, forgetting: bool | None = None, progress=None) -> dict:
+                  greedy: bool = False, forgetting: bool | None = None, progress=None, mesh=None) -> dict:
     """Runs every episode of `env_params.pool`; returns numpy per-episode arrays keyed by measure name.
 
-    `progress`, if given, is called with the number of episodes finished after each chunk.
+    Episodes run `chunk` at a time (the last chunk is padded with repeats of its last episode, so
+    one compilation serves every chunk).  With a `data` mesh the chunk's envs are sharded over
+    its devices (`chunk` is rounded up to a multiple of the device count).  `progress`, if given,
+    is called with the number of episodes finished after each chunk.
     """
     import numpy as np
 
+    from memonav_jax import parallel
+
     total = env_params.num_episodes
+    devices = 1 if mesh is None else mesh.size
+    chunk = -(-min(chunk, total) // devices) * devices
+    if mesh is not None:
+        variables, loc_variables, env_params = parallel.replicate((variables, loc_variables, env_params), mesh)
     run = jax.jit(run_episodes, static_argnums=(0,), static_argnames=("greedy", "forgetting"))
     parts = []
     for lo in range(0, total, chunk):
-        ids = jnp.arange(lo, min(lo + chunk, total), dtype=jnp.int32)
+        count = min(chunk, total - lo)
+        ids = np.minimum(np.arange(lo, lo + chunk), lo + count - 1).astype(np.int32)
+        ids = jnp.asarray(ids) if mesh is None else parallel.shard_envs(ids, mesh)
         rec = run(actor, variables, loc_variables, env_params, ids, jax.random.fold_in(key, lo),
                   greedy=greedy, forgetting=forgetting)
-        parts.append(jax.device_get(rec))
+        parts.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:count], jax.device_get(rec)))
         if progress is not None:
-            progress(int(ids.shape[0]))
+            progress(count)
     out = {k.split("/")[1]: np.concatenate([p.measures[k] for p in parts]) for k in MEASURES}
     out["nodes"] = np.concatenate([p.nodes for p in parts])
     out["forgotten"] = np.concatenate([p.forgotten for p in parts])

@@ -1,7 +1,7 @@
 """Run in a subprocess with 4 host devices: BC, PPO and evaluation on 4 devices equal 1 device.
 
     XLA_FLAGS=--xla_force_host_platform_device_count=4 python tests/multidevice_check.py
-Prints one JSON line {"bc": max |Δparam|, "ppo": ..., "eval": max |Δmeasure|}.
+Prints one JSON line {"bc": max |Δparam|, "ppo": ..., "evaluate_pool": max |Δmeasure|}.
 """
 
 import json
@@ -15,7 +15,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from memonav_jax import parallel  # noqa: E402
-from memonav_jax.evaluation import run_episodes  # noqa: E402
+from memonav_jax.evaluation import evaluate_pool  # noqa: E402
 from memonav_jax.train import bc, job as job_lib, ppo, world  # noqa: E402
 from memonav_jax.train.rollout import Actor  # noqa: E402
 from memonav_jax.train.state import new_train_state  # noqa: E402
@@ -51,16 +51,10 @@ def main():
                 new_state, _, _ = jax.jit(lambda pp, s, c: ppo.ppo_update(actor, cfg.ppo, pp, s, c))(p, state, carry)
             outs.append(jax.device_get(new_state.params))
         results[stage] = max_abs_diff(*outs)
-    evals = []
-    for devices in (1, 4):
-        mesh = parallel.make_mesh(devices)
-        actor = Actor(env, cfg.agent, mesh=mesh if devices > 1 else None)
-        ids = parallel.shard_envs(jax.numpy.arange(8, dtype=jax.numpy.int32), mesh)
-        rec = jax.jit(run_episodes, static_argnums=0)(actor, parallel.replicate(variables, mesh),
-                                                      parallel.replicate(loc, mesh), parallel.replicate(params, mesh),
-                                                      ids, key)
-        evals.append(jax.device_get(rec.measures))
-    results["eval"] = max_abs_diff(evals[0], evals[1])
+    mesh = parallel.make_mesh(4)
+    pooled = [evaluate_pool(Actor(env, cfg.agent, mesh=m), variables, loc, params, key, chunk=8, mesh=m)
+              for m in (None, mesh)]
+    results["evaluate_pool"] = max_abs_diff(pooled[0], pooled[1])
     print(json.dumps(results))
 
 
