@@ -10,6 +10,9 @@ timed first; null without it).  Lines:
   render:<v>      (with --variants) the fast renderer alone (cast + shade), variant <v>, no motion
   cast:<v>        (with --variants) the fast caster alone (hits, no shading), variant <v>
   motion          (with --variants) the motion alone
+  full_env        the whole `NavEnv.step` (motion, reward and done rules, auto-reset from a pool of
+                  1-goal hard episodes, one panorama + goal image per env); its `cost_vs_fast`
+                  is the fast line's rate over its own (target on an H100: at most 1.3)
 
 Smoke test on CPU:  python tools/bench_env.py --batch 8 --height 8 --width 32 --steps 2
 
@@ -46,10 +49,11 @@ def parse_args(argv):
     p.add_argument("--steps", type=int, default=20, help="timed steps per repeat")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats; the best is reported")
     p.add_argument("--scenes", type=int, default=8, help="distinct scenes the envs are spread over")
-    p.add_argument("--backends", default="fast,mjx,naive_baseline", help="comma-separated lines to time")
+    p.add_argument("--backends", default="fast,mjx,naive_baseline,full_env", help="comma-separated lines to time")
     p.add_argument("--variants", default="", help="also time the fast caster alone, e.g. 'reduce,packed,unrolled'")
     p.add_argument("--mjx-chunk", type=int, default=128, help="envs per chunk of mjx.ray rendering (memory)")
-    p.add_argument("--substeps", type=int, default=2, help="physics substeps of a forward move (ours)")
+    p.add_argument("--substeps", type=int, default=motion.MotionConfig().substeps,
+                   help="physics substeps of a forward move (ours; default: MotionConfig's)")
     p.add_argument("--baseline-substeps", type=int, default=5,
                    help="physics substeps of the naive baseline (MuJoCo default solver settings)")
     p.add_argument("--log", default="", help="also append the JSON lines to this file")
@@ -185,7 +189,7 @@ def runs(args):
     lines = {"fast": (ours, args.substeps, fast, True, True, False),
              "mjx": (ours, args.substeps, ray, True, True, False),
              "naive_baseline": (MUJOCO_DEFAULT_PHYSICS, args.baseline_substeps, ray, True, True, False)}
-    names = [k for k in args.backends.split(",") if k]
+    names = [k for k in args.backends.split(",") if k in lines]
     names.sort(key=lambda k: k != "naive_baseline")  # the baseline first, so every later line has its ratio
     chosen = [(k, *lines[k]) for k in names]
     for v in filter(None, args.variants.split(",")):
@@ -199,9 +203,9 @@ def runs(args):
 
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    unknown = set(filter(None, args.backends.split(","))) - {"fast", "mjx", "naive_baseline"}
+    unknown = set(filter(None, args.backends.split(","))) - {"fast", "mjx", "naive_baseline", "full_env"}
     if unknown:
-        raise ValueError(f"unknown --backends {sorted(unknown)}; choose from fast, mjx, naive_baseline")
+        raise ValueError(f"unknown --backends {sorted(unknown)}; choose from fast, mjx, naive_baseline, full_env")
     results, batches, baseline = [], {}, None
     for label, physics, substeps, cfg, with_motion, with_render, cast_only in runs(args):
         if physics not in batches:
@@ -215,7 +219,45 @@ def main(argv=None):
                       ratio=None if baseline is None else rate / baseline)
         report(result, args.log)
         results.append(result)
+    if "full_env" in args.backends.split(","):
+        rate = args.batch / full_env_seconds(args)
+        fast = next((r["env_steps_per_s"] for r in results if r["backend"] == "fast"), None)
+        result = dict(backend="full_env", batch=args.batch, height=args.height, width=args.width, boxes=args.boxes,
+                      seconds_per_step=args.batch / rate, env_steps_per_s=rate,
+                      ratio=None if baseline is None else rate / baseline,
+                      cost_vs_fast=None if fast is None else fast / rate)
+        report(result, args.log)
+        results.append(result)
     return results
+
+
+def full_env_seconds(args) -> float:
+    """Best seconds per vmapped `NavEnv.step` (random actions, auto-reset) over `args.batch` envs."""
+    from memonav_jax.env import episodes, navenv
+
+    pano = render.PanoramaConfig(height=args.height, width=args.width, fast_variant=args.fast_variant)
+    env = navenv.NavEnv(navenv.EnvConfig(panorama=pano, motion=motion.MotionConfig(substeps=args.substeps)), args.boxes)
+    bank = jax.tree_util.tree_map(jnp.asarray, stack_scenes(make_scenes(args.scenes, args.boxes)))
+    kind = "1goal_hard" if args.boxes >= 16 else "1goal_easy"
+    params = navenv.build_params(env, bank, episodes.sample_pool(bank, kind, 4 * args.scenes, 0)[1])
+    reset = jax.jit(jax.vmap(env.reset, in_axes=(None, 0)))
+    step = jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0)))
+
+    def advance(state, key):
+        key, sub = jax.random.split(key)
+        return step(params, state, jax.random.randint(sub, (args.batch,), 0, 4)), key
+
+    state, key = reset(params, jax.random.split(jax.random.PRNGKey(0), args.batch)), jax.random.PRNGKey(1)
+    state, key = advance(state, key)
+    jax.block_until_ready(state.obs)
+    best = np.inf
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        for _ in range(args.steps):
+            state, key = advance(state, key)
+        jax.block_until_ready(state.obs)
+        best = min(best, (time.perf_counter() - start) / args.steps)
+    return best
 
 
 def report(result: dict, log_path: str) -> None:
