@@ -48,6 +48,12 @@ def test_resume_with_another_config_is_refused(uninterrupted):
         job_lib.Job(tiny_config(STAGES, "ppo.lr=1e-3"), run_dir, resume=True, tensorboard=False)
 
 
+def test_a_fresh_run_never_overwrites_an_existing_run(uninterrupted):
+    run_dir, _, _ = uninterrupted
+    with pytest.raises(CheckpointError, match="already holds checkpoints"):
+        job_lib.Job(tiny_config(STAGES), run_dir, tensorboard=False)
+
+
 def test_resume_without_checkpoint_is_a_clear_cli_error(tmp_path, capsys):
     code = train_main(["--config", "configs/quick.yaml", "--run-dir", str(tmp_path), "--resume", "--no-tensorboard"])
     assert code == 2

@@ -51,6 +51,9 @@ class Job:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.checkpoints = Checkpointer(self.run_dir / "checkpoints", keep=cfg.run.keep_checkpoints)
+        if not resume and self.checkpoints.latest_step() is not None:
+            raise CheckpointError(f"{self.run_dir} already holds checkpoints; pass --resume to continue that run "
+                                  "or choose another --run-dir (nothing was overwritten)")
         self.resume_meta = self._resume_meta() if resume else None
         configlib.save_yaml(cfg, self.run_dir / "config.yaml")
         self.env = world.make_env(cfg)
