@@ -276,7 +276,8 @@ def test_bench_env_smoke(capsys, monkeypatch):
     # the physics compile costs ~1 min on 2 CPU cores; motion has its own tests, so step kinematically here
     kinematic = lambda substeps: lambda model, pose, action, key: pose + 0.01 * action  # noqa: E731
     monkeypatch.setattr(bench, "make_move", kinematic)
-    bench.main(["--batch", "4", "--height", "4", "--width", "16", "--steps", "1", "--boxes", "8", "--repeats", "1"])
+    bench.main(["--batch", "4", "--height", "4", "--width", "16", "--steps", "1", "--boxes", "8", "--repeats", "1",
+                "--backends", "naive_baseline,fast,mjx"])  # full_env compiles the real physics: see test_navenv
     lines = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert [line["backend"] for line in lines] == ["naive_baseline", "fast", "mjx"]
     for line in lines:
