@@ -43,9 +43,12 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
         nodes=jnp.zeros(num, jnp.int32), forgotten=jnp.zeros(num, jnp.int32), done=jnp.zeros(num, bool),
     )
 
+    table = actor.goal_table(variables, env_params, env.config.max_steps, num)
+
     def body(state, k):
         c, rec = state
-        action, _, _, _, _, agent_state = actor.act(variables, loc_variables, c, k, greedy=greedy, forgetting=forgetting)
+        action, _, _, _, _, agent_state = actor.act(variables, loc_variables, c, k, greedy=greedy, forgetting=forgetting,
+                                                    goal_table=table)
         nxt = jax.vmap(env.step, in_axes=(None, 0, 0, None))(env_params, c.env_state, action, False)
         first = nxt.done & ~rec.done
         latch = lambda new, old: jnp.where(first, new, old)

@@ -448,3 +448,13 @@ def _checked_obs_shape(obs_shape) -> tuple[int, int]:
     if len(obs_shape) != 2 or any(not isinstance(n, int) or n < 1 for n in obs_shape):
         raise ValueError(f"obs_shape must be (H, W) positive ints, e.g. (64, 252), got {obs_shape!r}.")
     return tuple(obs_shape)
+
+
+def encode_goals(variables: dict, cfg: AgentConfig, goal_rgb: jnp.ndarray, goal_depth: jnp.ndarray) -> jnp.ndarray:
+    """F_vis of goal panoramas: goal_rgb (N, H, W, 3) uint8, goal_depth (N, H, W, 1) -> (N, D) f32.
+
+    Equal to the e_goal `MemoNavNet` computes from the same images (F_vis has no dropout and its
+    input statistics are read, not updated), so it can be cached and passed as obs["goal_embedding"].
+    """
+    return MemoNavNet(cfg).apply(variables, goal_rgb, goal_depth.astype(jnp.float32),
+                                 method=MemoNavNet.encode_goal)

@@ -8,6 +8,8 @@ the segment start is kept once.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -17,6 +19,9 @@ from memonav_jax.agent import policy
 from memonav_jax.agent.agent_config import AgentConfig
 from memonav_jax.agent.encoders import LocalizationEncoder, RunningMeanAndVar, encoder_input
 from memonav_jax.env.navenv import EnvParams, NavEnv, NavState
+from memonav_jax.train import goal_cache
+
+GOAL_SLOTS_PER_ENV = 4  # distinct goals per env a replayed segment encodes in one batch (goal_cache)
 
 
 @struct.dataclass
@@ -79,7 +84,8 @@ class Actor:
         self.env = env
         self.cfg = agent_config
         self.mesh = mesh  # a `data` mesh: env-batched arrays made inside jit are pinned to it
-        self.loc_net = LocalizationEncoder(base_width=agent_config.loc_base_width, out_dim=agent_config.embed_dim)
+        self.loc_net = LocalizationEncoder(base_width=agent_config.loc_base_width, out_dim=agent_config.embed_dim,
+                                           dtype=policy.compute_dtype(agent_config))
 
     def localise(self, loc_variables, obs) -> jnp.ndarray:
         """(B, D) F_loc embeddings of a batch of observations (frozen: no gradient)."""
@@ -110,13 +116,29 @@ class Actor:
             have_been=info["have_been"], target_score=info["target_distance_score"],
         )
 
-    def act(self, variables, loc_variables, carry: RolloutCarry, key, greedy: bool = False, forgetting=None):
-        """One agent decision for the batch: returns (action, log_prob, value, loc, output, agent_state)."""
+    def goal_table(self, variables, env_params: EnvParams, steps: int, batch: int):
+        """Every pool goal's F_vis embedding (P, K, D) for `steps` × `batch` decisions with fixed
+        variables, or None when encoding each decision's goal is cheaper (P·K > steps·batch)."""
+        num_episodes, max_goals = env_params.goal_rgb.shape[:2]
+        if num_episodes * max_goals > steps * batch:
+            return None
+        encode = functools.partial(policy.encode_goals, variables, self.cfg)
+        return goal_cache.pool_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth)
+
+    def act(self, variables, loc_variables, carry: RolloutCarry, key, greedy: bool = False, forgetting=None,
+            goal_table=None):
+        """One agent decision for the batch: returns (action, log_prob, value, loc, output, agent_state).
+
+        goal_table: optional (P, K, D) pool goal embeddings (`goal_table`) used instead of F_vis on
+        the goal panoramas."""
         state = carry.env_state
         k_net, k_sample = jax.random.split(key)
         loc = self.localise(loc_variables, state.obs)
+        obs = state.obs
+        if goal_table is not None:
+            obs = with_goal_embedding(obs, goal_table[state.episode.episode, state.episode.goal_index])
         out, agent_state = policy.agent_step(
-            variables, carry.agent_state, state.obs, loc, state.info["episode_start"], state.info["goal_changed"],
+            variables, carry.agent_state, obs, loc, state.info["episode_start"], state.info["goal_changed"],
             self.cfg, k_net, train=False, forgetting=forgetting,
         )
         sampled = jax.random.categorical(k_sample, out.logits)
@@ -127,15 +149,17 @@ class Actor:
     def policy_segment(self, variables, loc_variables, env_params, carry: RolloutCarry, key, length: int):
         """`length` policy steps. Returns (carry, records (T, B), stats, last_value (B,))."""
 
+        table = self.goal_table(variables, env_params, length + 1, carry.env_state.done.shape[0])
+
         def body(c, k):
-            action, log_prob, value, loc, _, agent_state = self.act(variables, loc_variables, c, k)
+            action, log_prob, value, loc, _, agent_state = self.act(variables, loc_variables, c, k, goal_table=table)
             next_state = self.env_step(env_params, c.env_state, action)
             rec = self.record(c.env_state, loc, action, log_prob, value, next_state)
             return RolloutCarry(next_state, agent_state), (rec, EpisodeStats.of(next_state))
 
         keys = jax.random.split(key, length + 1)
         carry, (records, stats) = jax.lax.scan(body, carry, keys[:-1])
-        _, _, last_value, _, _, _ = self.act(variables, loc_variables, carry, keys[-1])
+        _, _, last_value, _, _, _ = self.act(variables, loc_variables, carry, keys[-1], goal_table=table)
         return carry, records, sum_stats(stats), last_value
 
     def expert_segment(self, loc_variables, env_params, env_state: NavState, length: int):
@@ -170,13 +194,17 @@ class Actor:
         """Recomputes the agent's outputs along a stored segment (T, B) from its start state.
 
         Observations are re-rendered from the stored poses; the memory is rebuilt from the stored
-        F_loc embeddings; previous actions come from the records. Returns PolicyOutput (T, B, ...).
+        F_loc embeddings; previous actions come from the records; the segment's distinct goals are
+        encoded once (`goal_cache.segment_goal_embeddings`). Returns PolicyOutput (T, B, ...).
         """
         observe = jax.vmap(self.env.observation_at, in_axes=(None, 0, 0, 0, 0))
+        encode = functools.partial(policy.encode_goals, variables, self.cfg)
+        goals = goal_cache.segment_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth, records.episode,
+                                                   records.goal_index, GOAL_SLOTS_PER_ENV * records.action.shape[1])
 
         def body(state, xs):
-            rec, k = xs
-            obs = observe(env_params, rec.episode, rec.goal_index, rec.pose, rec.step)
+            rec, goal, k = xs
+            obs = with_goal_embedding(observe(env_params, rec.episode, rec.goal_index, rec.pose, rec.step), goal)
             out, state = policy.agent_step(variables, state, obs, rec.loc, rec.episode_start, rec.goal_changed,
                                            self.cfg, k, train=train)
             return state.replace(prev_action=rec.action), out
@@ -184,8 +212,14 @@ class Actor:
         if remat:
             body = jax.checkpoint(body)
         keys = jax.random.split(key, records.action.shape[0])
-        _, outputs = jax.lax.scan(body, start, (records, keys))
+        _, outputs = jax.lax.scan(body, start, (records, goals, keys))
         return outputs
+
+
+def with_goal_embedding(obs: dict, goal_embedding: jnp.ndarray) -> dict:
+    """`obs` with the goal panoramas replaced by their embedding (B, D)."""
+    kept = {k: v for k, v in obs.items() if k not in ("goal_rgb", "goal_depth")}
+    return {**kept, "goal_embedding": goal_embedding}
 
 
 def sum_stats(stats: EpisodeStats) -> EpisodeStats:

@@ -1,0 +1,71 @@
+"""Goal embeddings computed once per distinct goal instead of once per step.
+
+A goal panorama stays the same for many steps, so F_vis need not see it at every step:
+
+* `pool_goal_embeddings`: during a rollout the parameters are fixed, so a table of every pool
+  goal's embedding (P, K, D), computed once per update, gives exactly the per-step e_goal.
+* `segment_goal_embeddings`: in the gradient replay of a segment (T, B), the distinct goals of the
+  segment are encoded once (with gradients) and gathered per step; when a segment holds more
+  distinct goals than `capacity`, a `lax.cond` falls back to encoding every step's goal
+  (time-chunked and rematerialised), so the result is exact either way.
+
+`encode(rgb (N, H, W, 3) uint8, depth (N, H, W, 1)) -> (N, D)` is F_vis with bound variables,
+e.g. `functools.partial(policy.encode_goals, variables, cfg)`.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+Encode = Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray]
+
+
+def pool_goal_embeddings(encode: Encode, goal_rgb: jnp.ndarray, goal_depth: jnp.ndarray,
+                         chunk: int = 512) -> jnp.ndarray:
+    """Embeddings of every goal panorama, goal_rgb (P, K, H, W, 3), goal_depth (P, K, H, W, 1)
+    -> (P, K, D) float32, without gradient, `chunk` panoramas at a time."""
+    num_episodes, max_goals = goal_rgb.shape[:2]
+    rgb, depth = _flat(goal_rgb), _flat(goal_depth)
+    total = rgb.shape[0]
+    chunk = min(chunk, total)
+    padded = -(-total // chunk) * chunk
+    index = jnp.minimum(jnp.arange(padded), total - 1).reshape(-1, chunk)
+    emb = jax.lax.map(lambda idx: encode(rgb[idx], depth[idx]), index)
+    emb = jax.lax.stop_gradient(emb.reshape(padded, -1)[:total])
+    return emb.reshape(num_episodes, max_goals, -1)
+
+
+def segment_goal_embeddings(encode: Encode, goal_rgb: jnp.ndarray, goal_depth: jnp.ndarray,
+                            episode: jnp.ndarray, goal_index: jnp.ndarray, capacity: int) -> jnp.ndarray:
+    """e_goal (T, B, D) of each step of a segment whose steps chase goal `goal_index` (T, B) of
+    pool episode `episode` (T, B); differentiable in `encode`'s variables.
+
+    At most `capacity` distinct goals are encoded in one batch; beyond that, every step's goal is.
+    """
+    max_goals = goal_rgb.shape[1]
+    rgb, depth = _flat(goal_rgb), _flat(goal_depth)
+    ids = (episode * max_goals + goal_index).astype(jnp.int32)
+    flat = ids.reshape(-1)
+    capacity = min(capacity, flat.shape[0])
+
+    def distinct(_):
+        unique, inverse = jnp.unique(flat, size=capacity, fill_value=flat[0], return_inverse=True)
+        return encode(rgb[unique], depth[unique])[inverse.reshape(-1)].reshape(*ids.shape, -1)
+
+    def every_step(_):
+        return jax.lax.map(jax.checkpoint(lambda row: encode(rgb[row], depth[row])), ids)
+
+    return jax.lax.cond(count_distinct(flat) <= capacity, distinct, every_step, None)
+
+
+def count_distinct(values: jnp.ndarray) -> jnp.ndarray:
+    """Number of distinct entries of an int array (N,) -> () int32."""
+    ordered = jnp.sort(values)
+    return 1 + jnp.sum(ordered[1:] != ordered[:-1]).astype(jnp.int32)
+
+
+def _flat(images: jnp.ndarray) -> jnp.ndarray:
+    return images.reshape(-1, *images.shape[2:])

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# The >= 10 M env-step MemoNav run (F_loc pretraining -> BC -> PPO) on one GPU, over two device
+# calls: a warm device machine keeps /tmp between calls, so `resume` continues the same run from
+# its last checkpoint with the compilation cache of `start`.
+# Usage on the device:  OUT=/path bash tools/gpu_run.sh start|resume      (EVAL=1: evaluate after)
+set -u
+phase=${1:?start or resume}
+OUT=${OUT:-/tmp/gpu_out}; RUN=${RUN:-/tmp/run10m}; T_TRAIN=${T_TRAIN:-560}; T_EVAL=${T_EVAL:-80}
+export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache PYTHONUNBUFFERED=1
+mkdir -p "$OUT"
+OVR="agent.compute_dtype=bfloat16 pretrain.steps=250 bc.updates=300 ppo.updates=40 eval.every=100000
+     run.log_every=5 run.checkpoint_every=15"
+log() { echo "[$(date +%H:%M:%S)] $*" | tee -a "$OUT/timings_$phase.txt"; }
+flag=""
+if [ "$phase" = resume ]; then
+  [ -d "$RUN/checkpoints" ] || { log "cold machine: no run in $RUN to resume"; exit 3; }
+  flag="--resume"
+fi
+log "train $phase"
+timeout "$T_TRAIN" python3 -m memonav_jax.train --config configs/memonav.yaml --run-dir "$RUN" --no-tensorboard \
+    $flag $OVR > "$OUT/train_$phase.txt" 2>&1
+log "train rc=$?"
+cp "$RUN/metrics.jsonl" "$RUN/config.yaml" "$OUT/" 2>/dev/null
+if [ "${EVAL:-0}" = 1 ]; then
+  for set in val_1goal_hard val_4goal; do
+    start=$(date +%s.%N)
+    timeout "$T_EVAL" python3 -m memonav_jax.evaluate --checkpoint "$RUN" --episodes "data/episodes/$set.json" \
+        --noise --out "$OUT/eval_$set.json" >> "$OUT/train_$phase.txt" 2>&1
+    rc=$?; end=$(date +%s.%N)
+    log "evaluate $set rc=$rc seconds=$(python3 -c "print(round($end-$start,1))")"
+  done
+fi
+tail -c 12000 "$OUT/train_$phase.txt" | tr '\r' '\n' | grep -v '^\s*$' | tail -n 60 > "$OUT/tail_$phase.txt"
+rm -f "$OUT/train_$phase.txt"

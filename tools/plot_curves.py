@@ -1,0 +1,117 @@
+"""Learning curves of a run from its metrics.jsonl, one panel per metric, against env-steps.
+
+    python tools/plot_curves.py RUN_DIR/metrics.jsonl --out docs/figures/memonav_curve.png
+    python tools/plot_curves.py metrics.jsonl --out curve.png --metrics bc/accuracy train/success
+
+Env-steps on the x axis are reconstructed from the run's RUN_DIR/config.yaml when given with
+--config (else the global update step is used): BC counts num_envs × clip_len per update, PPO
+num_envs × rollout_len.  Metrics absent from the file are skipped with a note.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+DEFAULT_METRICS = ("bc/action_ce", "bc/accuracy", "train/success", "train/spl", "eval/success")
+
+
+def read_metrics(path: Path) -> list[dict]:
+    """The JSON objects of a metrics.jsonl file, in order; a line that is not JSON raises ValueError."""
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{path}:{number} is not a JSON object ({err.msg})") from None
+    return rows
+
+
+def env_steps(rows: list[dict], layout: dict[str, tuple[int, int]]) -> list[float]:
+    """Env-steps done at each row.  layout: {stage: (first global step of the stage, env-steps per
+    update)} for "bc" and "ppo"; rows of other stages (and all rows when layout is empty) get their
+    global update step instead."""
+    if not layout:
+        return [float(r.get("step", 0)) for r in rows]
+    bc_start, bc_rate = layout.get("bc", (0, 0))
+    ppo_start, ppo_rate = layout.get("ppo", (0, 0))
+    bc_total = (ppo_start - bc_start) * bc_rate if "bc" in layout else 0
+    out = []
+    for r in rows:
+        step = r.get("step", 0)
+        if "ppo" in layout and step > ppo_start:
+            out.append(float(bc_total + (step - ppo_start) * ppo_rate))
+        elif "bc" in layout and step > bc_start:
+            out.append(float((step - bc_start) * bc_rate))
+        else:
+            out.append(0.0)
+    return out
+
+
+def plot(rows: list[dict], metrics: list[str], out: Path, layout: dict[str, tuple[int, int]]) -> list[str]:
+    """Writes the figure; returns the metrics plotted."""
+    x = env_steps(rows, layout)
+    present = [m for m in metrics if any(m in r for r in rows)]
+    if not present:
+        raise ValueError(f"none of {metrics} is in the metrics file")
+    fig, axes = plt.subplots(len(present), 1, figsize=(7, 2.2 * len(present)), squeeze=False, sharex=True)
+    for ax, name in zip(axes[:, 0], present):
+        pts = [(xi, r[name]) for xi, r in zip(x, rows) if name in r]
+        ax.plot([p[0] / 1e6 for p in pts], [p[1] for p in pts], marker="." if len(pts) < 40 else None)
+        ax.set_ylabel(name, fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("env-steps (millions, BC + PPO)")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return present
+
+
+def stage_layout(config_path: Path | None) -> dict[str, tuple[int, int]]:
+    """{stage: (first global step, env-steps per update)} of a run's config (see `env_steps`)."""
+    if config_path is None:
+        return {}
+    from memonav_jax.config import load_config
+    from memonav_jax.train.job import stage_lengths
+
+    cfg = load_config(str(config_path), [])
+    rate = {"bc": cfg.bc.num_envs * cfg.bc.clip_len, "ppo": cfg.ppo.num_envs * cfg.ppo.rollout_len}
+    layout, offset = {}, 0
+    lengths = stage_lengths(cfg)
+    for stage in cfg.run.stages:
+        length = lengths[stage]
+        if stage in rate:
+            layout[stage] = (offset, rate[stage])
+        offset += length
+    return layout
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("metrics_file", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="PNG to write")
+    p.add_argument("--config", type=Path, help="the run's config.yaml (env-steps per update)")
+    p.add_argument("--metrics", nargs="+", default=list(DEFAULT_METRICS))
+    args = p.parse_args(argv)
+    try:
+        rows = read_metrics(args.metrics_file)
+        present = plot(rows, args.metrics, args.out, stage_layout(args.config))
+    except (OSError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    skipped = sorted(set(args.metrics) - set(present))
+    print(f"wrote {args.out} ({', '.join(present)})" + (f"; not in the file: {', '.join(skipped)}" if skipped else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
