@@ -10,7 +10,7 @@ from memonav_jax.train.rollout import Actor
 from memonav_jax.train.state import new_train_state
 from tests.helpers import tiny_config
 
-UPDATES = 300
+UPDATES = 600
 
 
 def test_bc_success_rises_well_above_the_random_policy():

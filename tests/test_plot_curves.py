@@ -10,7 +10,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 
 import plot_curves  # noqa: E402
 from memonav_jax.configlib import save_yaml as save_config  # noqa: E402
-from helpers import tiny_config  # noqa: E402
+from tests.helpers import tiny_config  # noqa: E402
 
 
 def _write_run(tmp_path: Path) -> tuple[Path, Path]:
@@ -49,3 +49,10 @@ def test_cli_refuses_a_broken_file(tmp_path, capsys):
     assert plot_curves.main([str(bad), "--out", str(tmp_path / "x.png")]) == 2
     assert "metrics.jsonl:2" in capsys.readouterr().err
     assert plot_curves.main([str(tmp_path / "absent.jsonl"), "--out", str(tmp_path / "x.png")]) == 2
+
+
+def test_a_step_logged_twice_keeps_its_last_record(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"step": 1, "bc/accuracy": 0.1}\n{"step": 2, "bc/accuracy": 0.2}\n'
+                    '{"step": 2, "bc/accuracy": 0.3}\n{"step": 3, "bc/accuracy": 0.4}\n')
+    assert [r["bc/accuracy"] for r in plot_curves.read_metrics(path)] == [0.1, 0.3, 0.4]

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from helpers import tiny_config
+from tests.helpers import tiny_config
 from memonav_jax.agent import policy
 from memonav_jax.train import goal_cache, world
 from memonav_jax.train.rollout import Actor

@@ -42,6 +42,15 @@ def test_resume_gives_identical_parameters(uninterrupted, tmp_path):
     assert_trees_equal(resumed, variables)
 
 
+def test_resume_logs_each_step_once(tmp_path):
+    cfg = tiny_config(STAGES, "run.checkpoint_every=2")
+    assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=3) is None  # step 3 logged, not saved
+    assert Checkpointer(tmp_path / "checkpoints").latest_step() == 2
+    job_lib.run(cfg, tmp_path, resume=True, tensorboard=False)
+    steps = [json.loads(x)["step"] for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3, 4]
+
+
 def test_resume_with_another_config_is_refused(uninterrupted):
     run_dir, _, _ = uninterrupted
     with pytest.raises(CheckpointError, match="another config"):

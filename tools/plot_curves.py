@@ -24,15 +24,17 @@ DEFAULT_METRICS = ("bc/action_ce", "bc/accuracy", "train/success", "train/spl", 
 
 
 def read_metrics(path: Path) -> list[dict]:
-    """The JSON objects of a metrics.jsonl file, in order; a line that is not JSON raises ValueError."""
-    rows = []
+    """The JSON objects of a metrics.jsonl file in step order; a line that is not JSON raises
+    ValueError.  A step logged twice (a run resumed by an older version) keeps its last record."""
+    rows = {}
     for number, line in enumerate(path.read_text().splitlines(), 1):
         if line.strip():
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
             except json.JSONDecodeError as err:
                 raise ValueError(f"{path}:{number} is not a JSON object ({err.msg})") from None
-    return rows
+            rows[row.get("step", -number)] = row
+    return [rows[k] for k in sorted(rows)]
 
 
 def env_steps(rows: list[dict], layout: dict[str, tuple[int, int]]) -> list[float]:

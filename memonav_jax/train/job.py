@@ -67,7 +67,8 @@ class Job:
         self.actor = Actor(self.env, cfg.agent, mesh=self.mesh if self.mesh.size > 1 else None)
         self.train_bank = world.scene_bank(cfg, "train")
         self.val_bank = world.scene_bank(cfg, "val")
-        self.logger = RunLogger(self.run_dir, tensorboard=tensorboard)
+        self.logger = RunLogger(self.run_dir, tensorboard=tensorboard,
+                                resume_step=self.checkpoints.latest_step() if resume else None)
         self.offsets = self._stage_offsets()
         self.key = jax.random.PRNGKey(cfg.run.seed)
 

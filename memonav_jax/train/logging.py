@@ -11,10 +11,16 @@ from tqdm import tqdm
 
 
 class RunLogger:
-    """Appends slash-namespaced scalar metrics to `RUN_DIR/metrics.jsonl` and TensorBoard events."""
+    """Appends slash-namespaced scalar metrics to `RUN_DIR/metrics.jsonl` and TensorBoard events.
 
-    def __init__(self, run_dir: Path, tensorboard: bool = True):
+    `resume_step`: the global step of the checkpoint a resumed run continues from; records after
+    it (of updates the resumed run redoes) are dropped from metrics.jsonl so each step appears once.
+    """
+
+    def __init__(self, run_dir: Path, tensorboard: bool = True, resume_step: int | None = None):
         self.path = Path(run_dir) / "metrics.jsonl"
+        if resume_step is not None and self.path.is_file():
+            drop_records_after(self.path, resume_step)
         self.file = self.path.open("a")
         self.writer = None
         if tensorboard:
@@ -38,6 +44,21 @@ class RunLogger:
         self.file.close()
         if self.writer is not None:
             self.writer.close()
+
+
+def drop_records_after(path: Path, step: int) -> None:
+    """Rewrites a metrics.jsonl without its records of steps > `step` (unreadable lines are kept)."""
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            later = int(json.loads(line)["step"]) > step
+        except (ValueError, KeyError, TypeError):
+            later = False
+        if not later:
+            kept.append(line)
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(x + "\n" for x in kept))
+    tmp.replace(path)
 
 
 def progress_bar(stage: str, total: int, initial: int) -> tqdm:
