@@ -30,13 +30,31 @@ class EpisodeRecord:
     done: jnp.ndarray
 
 
+def episode_keys(key, episode_ids):
+    """-> (reset keys (E,), action keys (E,), net key): the randomness of pool episodes `episode_ids`
+    (E,), each derived from `key` and the episode's pool index alone."""
+    k_reset, k_run, k_net = jax.random.split(key, 3)
+    fold = lambda k: jax.vmap(jax.random.fold_in, in_axes=(None, 0))(k, episode_ids)
+    return fold(k_reset), fold(k_run), k_net
+
+
+def step_keys(run_keys, k_net, t):
+    """-> (net key, per-episode sample keys (E,)) of step `t` (int32 scalar)."""
+    return jax.random.fold_in(k_net, t), jax.vmap(jax.random.fold_in, in_axes=(0, None))(run_keys, t)
+
+
 def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, episode_ids, key,
                  greedy: bool = False, forgetting: bool | None = None) -> EpisodeRecord:
-    """Plays pool episodes `episode_ids` (E,) to the end (or max_steps). Returns `EpisodeRecord` (E)."""
+    """Plays pool episodes `episode_ids` (E,) to the end (or max_steps). Returns `EpisodeRecord` (E).
+
+    Each episode's randomness (actuation noise, sampled actions) comes from `key` folded with its
+    pool index, so its result does not depend on which other episodes share its batch (the chunk
+    size, the device count); the random_node LTM ablation still draws from one key per step.
+    """
     env = actor.env
     num = episode_ids.shape[0]
-    k_reset, k_run = jax.random.split(key)
-    env_state = jax.vmap(env.reset_to, in_axes=(None, 0, 0))(env_params, episode_ids, jax.random.split(k_reset, num))
+    reset_keys, run_keys, k_net = episode_keys(key, episode_ids)
+    env_state = jax.vmap(env.reset_to, in_axes=(None, 0, 0))(env_params, episode_ids, reset_keys)
     carry = RolloutCarry(env_state, policy.initial_agent_state(actor.cfg, num))
     record = EpisodeRecord(
         measures={k: jnp.zeros(num, env_state.info[k].dtype) for k in MEASURES},
@@ -45,10 +63,11 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
 
     table = actor.goal_table(variables, env_params, env.config.max_steps, num)
 
-    def body(state, k):
+    def body(state, t):
         c, rec = state
-        action, _, _, _, _, agent_state = actor.act(variables, loc_variables, c, k, greedy=greedy, forgetting=forgetting,
-                                                    goal_table=table)
+        net_key, sample_keys = step_keys(run_keys, k_net, t)
+        action, _, _, _, _, agent_state = actor.act(variables, loc_variables, c, net_key, greedy=greedy,
+                                                    forgetting=forgetting, goal_table=table, sample_keys=sample_keys)
         nxt = jax.vmap(env.step, in_axes=(None, 0, 0, None))(env_params, c.env_state, action, False)
         first = nxt.done & ~rec.done
         latch = lambda new, old: jnp.where(first, new, old)
@@ -61,7 +80,7 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
         )
         return (RolloutCarry(nxt, agent_state), rec), None
 
-    (_, record), _ = jax.lax.scan(body, (carry, record), jax.random.split(k_run, env.config.max_steps))
+    (_, record), _ = jax.lax.scan(body, (carry, record), jnp.arange(env.config.max_steps))
     return record
 
 
@@ -89,7 +108,7 @@ def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams,
         count = min(chunk, total - lo)
         ids = np.minimum(np.arange(lo, lo + chunk), lo + count - 1).astype(np.int32)
         ids = jnp.asarray(ids) if mesh is None else parallel.shard_envs(ids, mesh)
-        rec = run(actor, variables, loc_variables, env_params, ids, jax.random.fold_in(key, lo),
+        rec = run(actor, variables, loc_variables, env_params, ids, key,
                   greedy=greedy, forgetting=forgetting)
         parts.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:count], jax.device_get(rec)))
         if progress is not None:

@@ -30,6 +30,7 @@ from flax import struct
 from memonav_jax.agent import policy
 from memonav_jax.agent.memory import GraphMemory
 from memonav_jax.env.navenv import EnvParams, NavEnv
+from memonav_jax.evaluation import episode_keys, step_keys
 from memonav_jax.train.rollout import Actor, RolloutCarry
 
 END_MEASURES = ("episode/success", "episode/spl", "episode/progress", "episode/ppl",
@@ -177,20 +178,23 @@ def _record_device(actor: Actor, variables, loc_variables, env_params: EnvParams
     """The jitted scan: -> (StepTrace (T, E, ...), EpisodeEnd (E, ...))."""
     env = actor.env
     num = episode_ids.shape[0]
-    k_reset, k_run = jax.random.split(key)
-    env_state = jax.vmap(env.reset_to, in_axes=(None, 0, 0))(env_params, episode_ids, jax.random.split(k_reset, num))
+    reset_keys, run_keys, k_net = episode_keys(key, episode_ids)
+    env_state = jax.vmap(env.reset_to, in_axes=(None, 0, 0))(env_params, episode_ids, reset_keys)
     carry = RolloutCarry(env_state, policy.initial_agent_state(actor.cfg, num))
     slots = carry.agent_state.memory.valid.shape[-1]
     positions = jnp.full((num, slots, 2), jnp.nan, jnp.float32)
     end = EpisodeEnd(done=jnp.zeros(num, bool), final_pose=env_state.episode.pose,
                      measures={k: jnp.zeros(num, env_state.info[k].dtype) for k in END_MEASURES})
     step_env = jax.vmap(env.step, in_axes=(None, 0, 0, None))
+    table = actor.goal_table(variables, env_params, env.config.max_steps, num)
 
-    def body(loop, k):
+    def body(loop, t):
         c, positions, end = loop
         state = c.env_state
-        action, _, _, _, out, agent_state = actor.act(variables, loc_variables, c, k, greedy=greedy,
-                                                      forgetting=forgetting)
+        net_key, sample_keys = step_keys(run_keys, k_net, t)
+        action, _, _, _, out, agent_state = actor.act(variables, loc_variables, c, net_key, greedy=greedy,
+                                                      forgetting=forgetting, goal_table=table,
+                                                      sample_keys=sample_keys)
         positions = track_node_positions(positions, c.agent_state.memory, agent_state.memory,
                                          state.episode.pose[:, :2], state.info["episode_start"])
         nxt = step_env(env_params, state, action, False)
@@ -198,8 +202,7 @@ def _record_device(actor: Actor, variables, loc_variables, env_params: EnvParams
         trace = _trace(state, action, out, agent_state, end.done, positions)
         return (RolloutCarry(nxt, agent_state), positions, end), trace
 
-    keys = jax.random.split(k_run, env.config.max_steps)
-    (last, _, end), traces = jax.lax.scan(body, (carry, positions, end), keys)
+    (last, _, end), traces = jax.lax.scan(body, (carry, positions, end), jnp.arange(env.config.max_steps))
     final_pose = jnp.where(end.done[:, None], end.final_pose, last.env_state.episode.pose)
     return traces, end.replace(final_pose=final_pose)
 

@@ -78,3 +78,17 @@ def test_replay_reproduces_the_rollout(setup):
     log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), records.action[..., None], -1)[..., 0]
     np.testing.assert_allclose(log_prob, records.log_prob, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(out.value, records.value, rtol=1e-4, atol=1e-4)
+
+
+def test_evaluation_results_do_not_depend_on_the_chunk_size(setup):
+    from memonav_jax.evaluation import evaluate_pool
+
+    cfg, actor, params, variables, loc_variables = setup
+    key = jax.random.PRNGKey(8)
+    whole = evaluate_pool(actor, variables, loc_variables, params, key, chunk=6)
+    split = evaluate_pool(actor, variables, loc_variables, params, key, chunk=4)
+    assert whole["steps"].min() < cfg.env.max_steps  # some episodes end early, so sampling mattered
+    for name in ("success", "spl", "steps", "path_length", "nodes"):
+        np.testing.assert_allclose(split[name], whole[name], rtol=1e-5, atol=1e-5, err_msg=name)
+    other = evaluate_pool(actor, variables, loc_variables, params, jax.random.PRNGKey(9), chunk=6)
+    assert not np.array_equal(other["path_length"], whole["path_length"])  # the seed does matter

@@ -126,11 +126,12 @@ class Actor:
         return goal_cache.pool_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth)
 
     def act(self, variables, loc_variables, carry: RolloutCarry, key, greedy: bool = False, forgetting=None,
-            goal_table=None):
+            goal_table=None, sample_keys=None):
         """One agent decision for the batch: returns (action, log_prob, value, loc, output, agent_state).
 
         goal_table: optional (P, K, D) pool goal embeddings (`goal_table`) used instead of F_vis on
-        the goal panoramas."""
+        the goal panoramas.  sample_keys: optional (B,) keys, one per env, to sample each env's
+        action with its own key (so an env's actions do not depend on its batch position)."""
         state = carry.env_state
         k_net, k_sample = jax.random.split(key)
         loc = self.localise(loc_variables, state.obs)
@@ -141,7 +142,10 @@ class Actor:
             variables, carry.agent_state, obs, loc, state.info["episode_start"], state.info["goal_changed"],
             self.cfg, k_net, train=False, forgetting=forgetting,
         )
-        sampled = jax.random.categorical(k_sample, out.logits)
+        if sample_keys is None:
+            sampled = jax.random.categorical(k_sample, out.logits)
+        else:
+            sampled = jax.vmap(jax.random.categorical)(sample_keys, out.logits)
         action = jnp.where(greedy, jnp.argmax(out.logits, axis=-1), sampled).astype(jnp.int32)
         log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), action[:, None], axis=-1)[:, 0]
         return action, log_prob, out.value, loc, out, agent_state.replace(prev_action=action)
