@@ -30,7 +30,7 @@ def setup():
 
 
 def _encode(cfg, variables):
-    return functools.partial(policy.encode_goals, variables, cfg.agent)
+    return functools.partial(policy.encode_panoramas, variables, cfg.agent)
 
 
 def test_pool_table_equals_direct_encoding(setup):

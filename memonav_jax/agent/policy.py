@@ -32,7 +32,8 @@ Departures from the paper / reference code, with reasons:
   recently visited neighbours kept); `graph_impl="dense"` is the reference's full form.
 - F_vis encodes the current and goal panoramas in one batch of 2B (so its running input
   statistics, when updated, see both at once, as the reference's two calls do in sequence).  A
-  cached goal embedding can be passed as obs["goal_embedding"] instead of the goal images.
+  cached goal embedding can be passed as obs["goal_embedding"] instead of the goal images, and a
+  precomputed current embedding as obs["embedding"] (training replays batch F_vis over time).
 - Policy fusion 3D → 2D → H (1536 → 1024 → 512 at paper sizes); the reference's fixed numbers.
 - CNN-LSTM (paper supp. "Reproduction of CNNLSTM"): PE(step) is added to e_cur ("positional
   embeddings added to the encoded observations"), concat[e_goal, e_cur] → Linear(H); the last F of
@@ -188,7 +189,8 @@ class MemoNavNet(nn.Module):
         """One step for a batch.
 
         obs: rgb (B, H, W, 3) uint8, depth (B, H, W, 1) f32, goal_rgb, goal_depth (same shapes),
-        or goal_embedding (B, D) instead of the goal images.  state: the AgentState of this step
+        or goal_embedding (B, D) instead of the goal images, or embedding and goal_embedding
+        (B, D) instead of all images (F_vis computed outside, `encode_panoramas`).  state: the AgentState of this step
         (memory already updated with this observation, step = its time).  episode_start (B,) bool
         zeroes the LSTM state, the previous action, the recurrent LTM and the frames.
         forgetting: honour memory.forgotten (else every valid node is retained).
@@ -212,6 +214,8 @@ class MemoNavNet(nn.Module):
 
     def encode(self, obs: dict, update_stats: bool = False):
         """F_vis of the current and goal panoramas: -> (e_cur (B, D), e_goal (B, D)) float32."""
+        if "embedding" in obs:
+            return obs["embedding"], obs["goal_embedding"]
         if "goal_embedding" in obs:
             return self.visual_encoder(obs["rgb"], obs["depth"], update_stats), obs["goal_embedding"]
         rgb = jnp.concatenate([obs["rgb"], obs["goal_rgb"]], axis=0)
@@ -219,9 +223,9 @@ class MemoNavNet(nn.Module):
         both = self.visual_encoder(rgb, depth, update_stats)
         return jnp.split(both, 2, axis=0)
 
-    def encode_goal(self, goal_rgb: jnp.ndarray, goal_depth: jnp.ndarray) -> jnp.ndarray:
-        """F_vis of goal panoramas (B, H, W, 3) uint8, (B, H, W, 1) -> (B, D), to cache per goal."""
-        return self.visual_encoder(goal_rgb, goal_depth)
+    def encode_panoramas(self, rgb: jnp.ndarray, depth: jnp.ndarray) -> jnp.ndarray:
+        """F_vis of panoramas (B, H, W, 3) uint8, (B, H, W, 1) -> (B, D), computed outside a step."""
+        return self.visual_encoder(rgb, depth)
 
     def _map_branch(self, e_cur, e_goal, state, episode_start, train, forgetting):
         mem = state.memory if forgetting else jax.vmap(graph_memory.restore_all)(state.memory)
@@ -427,6 +431,13 @@ def _checked_flags(state: AgentState, episode_start, goal_changed):
 
 
 def _check_obs(obs: dict, batch: int, cfg: AgentConfig) -> None:
+    if "embedding" in obs:
+        for k in ("embedding", "goal_embedding"):
+            if k not in obs or obs[k].shape != (batch, cfg.embed_dim):
+                got = obs[k].shape if k in obs else "nothing"
+                raise ValueError(f"obs['embedding'] needs obs['goal_embedding'] too, both (B, D) = "
+                                 f"{(batch, cfg.embed_dim)}; obs[{k!r}] is {got}.")
+        return
     needed = ("rgb", "depth") + (() if "goal_embedding" in obs else ("goal_rgb", "goal_depth"))
     missing = [k for k in needed if k not in obs]
     if missing:
@@ -450,11 +461,11 @@ def _checked_obs_shape(obs_shape) -> tuple[int, int]:
     return tuple(obs_shape)
 
 
-def encode_goals(variables: dict, cfg: AgentConfig, goal_rgb: jnp.ndarray, goal_depth: jnp.ndarray) -> jnp.ndarray:
-    """F_vis of goal panoramas: goal_rgb (N, H, W, 3) uint8, goal_depth (N, H, W, 1) -> (N, D) f32.
+def encode_panoramas(variables: dict, cfg: AgentConfig, rgb: jnp.ndarray, depth: jnp.ndarray) -> jnp.ndarray:
+    """F_vis of panoramas: rgb (N, H, W, 3) uint8, depth (N, H, W, 1) -> (N, D) float32.
 
-    Equal to the e_goal `MemoNavNet` computes from the same images (F_vis has no dropout and its
-    input statistics are read, not updated), so it can be cached and passed as obs["goal_embedding"].
+    Equal to the e_cur / e_goal `MemoNavNet` computes from the same images (F_vis has no dropout
+    and its input statistics are read, not updated), so it can be computed outside the step and
+    passed as obs["embedding"] / obs["goal_embedding"].
     """
-    return MemoNavNet(cfg).apply(variables, goal_rgb, goal_depth.astype(jnp.float32),
-                                 method=MemoNavNet.encode_goal)
+    return MemoNavNet(cfg).apply(variables, rgb, depth.astype(jnp.float32), method=MemoNavNet.encode_panoramas)

@@ -10,7 +10,7 @@ A goal panorama stays the same for many steps, so F_vis need not see it at every
   (time-chunked and rematerialised), so the result is exact either way.
 
 `encode(rgb (N, H, W, 3) uint8, depth (N, H, W, 1)) -> (N, D)` is F_vis with bound variables,
-e.g. `functools.partial(policy.encode_goals, variables, cfg)`.
+e.g. `functools.partial(policy.encode_panoramas, variables, cfg)`.
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ from memonav_jax.env.navenv import EnvParams, NavEnv, NavState
 from memonav_jax.train import goal_cache
 
 GOAL_SLOTS_PER_ENV = 4  # distinct goals per env a replayed segment encodes in one batch (goal_cache)
+PANORAMAS_PER_BATCH = 2048  # encoders over a stored segment run on about this many panoramas at once
 
 
 @struct.dataclass
@@ -122,7 +123,7 @@ class Actor:
         num_episodes, max_goals = env_params.goal_rgb.shape[:2]
         if num_episodes * max_goals > steps * batch:
             return None
-        encode = functools.partial(policy.encode_goals, variables, self.cfg)
+        encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
         return goal_cache.pool_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth)
 
     def act(self, variables, loc_variables, carry: RolloutCarry, key, greedy: bool = False, forgetting=None,
@@ -152,7 +153,6 @@ class Actor:
 
     def policy_segment(self, variables, loc_variables, env_params, carry: RolloutCarry, key, length: int):
         """`length` policy steps. Returns (carry, records (T, B), stats, last_value (B,))."""
-
         table = self.goal_table(variables, env_params, length + 1, carry.env_state.done.shape[0])
 
         def body(c, k):
@@ -167,19 +167,34 @@ class Actor:
         return carry, records, sum_stats(stats), last_value
 
     def expert_segment(self, loc_variables, env_params, env_state: NavState, length: int):
-        """`length` shortest-path-expert steps from `env_state` (no network). Returns (state, records, stats)."""
+        """`length` shortest-path-expert steps from `env_state`. Returns (state, records, stats).
+
+        The expert needs no network, so the scan only steps the envs; F_loc then embeds the
+        re-rendered observations of the whole segment in large batches (`over_segment`).
+        """
         expert = jax.vmap(self.env.expert_action, in_axes=(None, 0))
 
         def body(state, _):
             action = expert(env_params, state)
-            loc = self.localise(loc_variables, state.obs)
             next_state = self.env_step(env_params, state, action)
             zeros = jnp.zeros(action.shape, jnp.float32)
-            rec = self.record(state, loc, action, zeros, zeros, next_state)
+            rec = self.record(state, jnp.zeros(state.obs["rgb"].shape[:1] + (self.cfg.embed_dim,)), action,
+                              zeros, zeros, next_state)
             return next_state, (rec, EpisodeStats.of(next_state))
 
         state, (records, stats) = jax.lax.scan(body, env_state, None, length=length)
-        return state, records, sum_stats(stats)
+        loc = self.over_segment(env_params, records, lambda obs: self.localise(loc_variables, obs))
+        return state, records.replace(loc=loc), sum_stats(stats)
+
+    def over_segment(self, env_params, records: StepRecord, fn, remat: bool = False):
+        """fn(obs of B envs) -> (B, ...) applied to every step of a stored segment (T, B), its
+        observations re-rendered from the stored poses, ≈ PANORAMAS_PER_BATCH panoramas per call.
+        remat: recompute each batch in the backward pass instead of storing its activations."""
+        observe = jax.vmap(self.env.observation_at, in_axes=(None, 0, 0, 0, 0))
+        one_step = lambda rec: fn(observe(env_params, rec.episode, rec.goal_index, rec.pose, rec.step))
+        steps, batch = records.action.shape
+        return jax.lax.map(jax.checkpoint(one_step) if remat else one_step, records,
+                           batch_size=max(1, min(steps, PANORAMAS_PER_BATCH // batch)))
 
     def updated_input_stats(self, batch_stats: dict, obs) -> dict:
         """F_vis's running input statistics merged with a batch of observations (current + goal).
@@ -197,18 +212,19 @@ class Actor:
                train: bool = True, remat: bool = True):
         """Recomputes the agent's outputs along a stored segment (T, B) from its start state.
 
-        Observations are re-rendered from the stored poses; the memory is rebuilt from the stored
-        F_loc embeddings; previous actions come from the records; the segment's distinct goals are
-        encoded once (`goal_cache.segment_goal_embeddings`). Returns PolicyOutput (T, B, ...).
+        F_vis runs outside the recurrence: over the observations re-rendered from the stored poses
+        in large batches (`over_segment`), and once per distinct goal of the segment
+        (`goal_cache.segment_goal_embeddings`); the memory is rebuilt from the stored F_loc
+        embeddings; previous actions come from the records. Returns PolicyOutput (T, B, ...).
         """
-        observe = jax.vmap(self.env.observation_at, in_axes=(None, 0, 0, 0, 0))
-        encode = functools.partial(policy.encode_goals, variables, self.cfg)
+        encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
         goals = goal_cache.segment_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth, records.episode,
                                                    records.goal_index, GOAL_SLOTS_PER_ENV * records.action.shape[1])
+        frames = self.over_segment(env_params, records, lambda obs: encode(obs["rgb"], obs["depth"]), remat=remat)
 
         def body(state, xs):
-            rec, goal, k = xs
-            obs = with_goal_embedding(observe(env_params, rec.episode, rec.goal_index, rec.pose, rec.step), goal)
+            rec, frame, goal, k = xs
+            obs = {"embedding": frame, "goal_embedding": goal}
             out, state = policy.agent_step(variables, state, obs, rec.loc, rec.episode_start, rec.goal_changed,
                                            self.cfg, k, train=train)
             return state.replace(prev_action=rec.action), out
@@ -216,7 +232,7 @@ class Actor:
         if remat:
             body = jax.checkpoint(body)
         keys = jax.random.split(key, records.action.shape[0])
-        _, outputs = jax.lax.scan(body, start, (records, goals, keys))
+        _, outputs = jax.lax.scan(body, start, (records, frames, goals, keys))
         return outputs
 
 
