@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 
 import bench_parts  # noqa: E402
@@ -25,3 +27,10 @@ def test_every_part_is_timed_and_the_update_is_the_whole(capsys):
 def test_bad_arguments_are_refused(capsys):
     assert bench_parts.main(["--config", "configs/quick.yaml", "no_such.key=1"]) == 2
     assert "no_such" in capsys.readouterr().err
+
+
+def test_overrides_may_follow_the_stages():
+    args = bench_parts.parse_args(["--stages", "bc", "agent.compute_dtype=bfloat16"])
+    assert args.stages == ["bc"] and args.overrides == ["agent.compute_dtype=bfloat16"]
+    with pytest.raises(SystemExit):
+        bench_parts.parse_args(["--stages", "bc,rl"])

@@ -22,17 +22,23 @@ import json
 import sys
 import time
 
+STAGES = ("bc", "ppo")
+
 
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default="configs/memonav.yaml")
     p.add_argument("--repeats", type=int, default=3, help="timed calls per part")
     p.add_argument("--scenes", type=int, default=16, help="training scenes in the bank")
-    p.add_argument("--stages", nargs="+", default=["bc", "ppo"], choices=["bc", "ppo"])
-    p.add_argument("overrides", nargs="*")
+    p.add_argument("--stages", default="bc,ppo", help="comma-separated stages to time: bc, ppo or bc,ppo")
+    p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. agent.compute_dtype=bfloat16")
     args = p.parse_args(argv)
     if args.repeats < 1:
         p.error(f"--repeats must be >= 1, got {args.repeats}")
+    args.stages = args.stages.split(",")
+    unknown = [s for s in args.stages if s not in STAGES]
+    if unknown:
+        p.error(f"--stages: unknown stage(s) {unknown}; choose from {','.join(STAGES)}")
     return args
 
 

@@ -26,8 +26,19 @@ def parse_args(argv):
     p.add_argument("--num-envs", type=int, help="global env count (default: ppo.num_envs × devices)")
     p.add_argument("--updates", type=int, default=3, help="timed updates")
     p.add_argument("--scenes", type=int, default=16, help="training scenes in the bank")
-    p.add_argument("overrides", nargs="*")
-    return p.parse_args(argv)
+    p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. agent.compute_dtype=bfloat16")
+    args = p.parse_args(argv)
+    for name in ("updates", "scenes"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.num_envs is not None and args.num_envs < 1:
+        p.error(f"--num-envs must be >= 1, got {args.num_envs}")
+    return args
+
+
+def progress(message: str, start: float) -> None:
+    """One line on stderr, so a run stopped by a time limit still shows how far it got."""
+    print(f"[bench_train {time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
 
 
 def peak_for(device) -> float | None:
@@ -45,11 +56,16 @@ def main(argv=None) -> int:
     from memonav_jax.train.rollout import Actor
     from memonav_jax.train.state import new_train_state
 
-    cfg = load_config(args.config, args.overrides)
-    mesh = parallel.make_mesh(args.devices)
-    num_envs = args.num_envs or cfg.ppo.num_envs * mesh.size
-    cfg = configlib.apply_overrides(cfg, [f"ppo.num_envs={num_envs}", f"scenes.train_count={args.scenes}"])
-    parallel.check_divisible(num_envs, mesh)
+    begin = time.perf_counter()
+    try:
+        cfg = load_config(args.config, args.overrides)
+        mesh = parallel.make_mesh(args.devices)
+        num_envs = args.num_envs or cfg.ppo.num_envs * mesh.size
+        cfg = configlib.apply_overrides(cfg, [f"ppo.num_envs={num_envs}", f"scenes.train_count={args.scenes}"])
+        parallel.check_divisible(num_envs, mesh)
+    except (configlib.ConfigError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     env = world.make_env(cfg)
     actor = Actor(env, cfg.agent, mesh=mesh if mesh.size > 1 else None)
     key = jax.random.PRNGKey(0)
@@ -61,18 +77,21 @@ def main(argv=None) -> int:
     carry = jax.jit(actor.initial_carry, static_argnums=2)(params, key, num_envs)
     carry = parallel.shard_envs(carry, mesh)
     update = jax.jit(lambda p, s, c: ppo.ppo_update(actor, cfg.ppo, p, s, c))
+    progress(f"scenes, pool and state ready ({num_envs} envs); compiling the update", begin)
     t0 = time.perf_counter()
     compiled = update.lower(params, state, carry).compile()
     compile_s = time.perf_counter() - t0
+    progress(f"compiled in {compile_s:.1f} s; warm-up update", begin)
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float(cost.get("flops", 0.0)) if cost else 0.0
     state, carry, _ = compiled(params, state, carry)
     jax.block_until_ready(state.params)
     t0 = time.perf_counter()
-    for _ in range(args.updates):
+    for i in range(args.updates):
         state, carry, metrics = compiled(params, state, carry)
-    jax.block_until_ready(state.params)
+        jax.block_until_ready(state.params)
+        progress(f"timed update {i + 1}/{args.updates}: {(time.perf_counter() - t0) / (i + 1):.2f} s/update", begin)
     seconds = (time.perf_counter() - t0) / args.updates
     steps = num_envs * cfg.ppo.rollout_len
     peak = peak_for(jax.devices()[0])

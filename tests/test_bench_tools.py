@@ -1,0 +1,57 @@
+"""tools/bench_train.py and tools/bench_pieces.py run end to end on a tiny config (CPU)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+
+import bench_pieces  # noqa: E402
+import bench_train  # noqa: E402
+from tests.helpers import TINY  # noqa: E402
+
+PIECES = ["render", "f_loc", "f_vis_forward", "f_vis_grad", "agent_forward", "agent_grad"]
+
+
+def json_lines(text: str) -> list[dict]:
+    return [json.loads(x) for x in text.splitlines()]
+
+
+def test_bench_train_reports_one_timed_run_and_its_progress(capsys):
+    assert bench_train.main(["--config", "configs/quick.yaml", "--updates", "1", "--scenes", "1", *TINY]) == 0
+    out = capsys.readouterr()
+    (record,) = json_lines(out.out)
+    assert record["env_steps_per_s"] > 0 and record["seconds_per_update"] > 0
+    assert record["num_envs"] * record["rollout_len"] / record["seconds_per_update"] == record["env_steps_per_s"]
+    assert "compiled in" in out.err and "timed update 1/1" in out.err
+
+
+def test_bench_train_refuses_bad_input_with_a_message(capsys):
+    assert bench_train.main(["--config", "configs/quick.yaml", "ppo.no_such_key=1"]) == 2
+    assert "no_such_key" in capsys.readouterr().err
+
+
+def test_bench_pieces_times_every_piece(capsys):
+    args = ["--config", "configs/quick.yaml", "--panoramas", "8", "--envs", "4", "--repeats", "1", "--scenes", "1"]
+    assert bench_pieces.main(args + TINY) == 0
+    lines = json_lines(capsys.readouterr().out)
+    assert [x["piece"] for x in lines] == PIECES
+    assert [x["items"] for x in lines] == [8, 8, 8, 8, 4, 4]
+    for x in lines:
+        assert x["seconds"] > 0 and abs(x["us_per_item"] * x["items_per_s"] - 1e6) < 1e-3
+
+
+def test_bench_pieces_cost_mode_counts_more_work_for_a_gradient(capsys):
+    args = ["--config", "configs/quick.yaml", "--panoramas", "8", "--envs", "4", "--scenes", "1", "--cost"]
+    assert bench_pieces.main(args + TINY) == 0
+    cost = {x["piece"]: x for x in json_lines(capsys.readouterr().out)}
+    assert list(cost) == PIECES
+    assert cost["f_vis_grad"]["gflop_per_item"] > 1.5 * cost["f_vis_forward"]["gflop_per_item"] > 0
+    assert cost["agent_grad"]["gflop_per_item"] > cost["agent_forward"]["gflop_per_item"] > 0
+
+
+def test_bench_pieces_refuses_bad_input(capsys):
+    assert bench_pieces.main(["--config", "configs/quick.yaml", "no_such.key=1"]) == 2
+    assert "no_such" in capsys.readouterr().err
