@@ -159,8 +159,8 @@ def test_summarise_normal_interval_by_hand():
     # SR values 1, 0, 1, 1: mean 0.75, sample std = sqrt((3·0.0625 + 0.5625) / 3) = 0.5,
     # half-width = 1.96 · 0.5 / √4 = 0.49
     assert summary["sr"] == pytest.approx(0.75)
-    assert summary["sr_hi"] - summary["sr"] == pytest.approx(Z95 * 0.25, rel=1e-6)
     assert summary["sr"] - summary["sr_lo"] == pytest.approx(Z95 * 0.25, rel=1e-6)
+    assert summary["sr_hi"] == 1.0  # 0.75 + 0.49, clipped to the rate's range
     # SPL values 0.8, 0, 1, 0: mean 0.45; deviations .35, -.45, .55, -.45, squares sum 0.83,
     # std = sqrt(0.83 / 3) = 0.525991, half = 1.96 · 0.525991 / 2 = 0.515467
     assert summary["spl"] == pytest.approx(0.45)
@@ -172,6 +172,15 @@ def test_summarise_normal_interval_by_hand():
 def test_single_episode_has_no_normal_interval():
     mean, low, high = mean_interval([0.7])
     assert mean == 0.7 and math.isnan(low) and math.isnan(high)
+
+
+def test_normal_interval_of_a_rate_near_zero_stays_inside_its_range():
+    values = np.zeros(1000)
+    values[:2] = 1.0  # 0.2 % success: mean − 1.96·σ/√n is negative
+    mean, low, high = mean_interval(values)
+    assert low < 0 < mean < high
+    assert mean_interval(values, bounds=(0.0, 1.0)) == (mean, 0.0, high)
+    assert mean_interval(1 - values, bounds=(0.0, 1.0))[2] == 1.0
 
 
 def test_bootstrap_is_seeded_and_close_to_normal_for_large_samples():
@@ -192,12 +201,13 @@ def test_summarise_by_dataset_and_markdown_table():
                rec(2, 1, 8.0, [2.0, 2.0], dataset="2-goal")]
     rows = summarise_by_dataset(records)
     assert list(rows) == ["1-goal hard", "2-goal"]
-    # 1-goal hard: SR 1, 0 → 50.0 ± 1.96 · 0.7071 / √2 · 100 = 98.0; SPL 0.8, 0 → 40.0 ± 78.4
+    # 1-goal hard: SR 1, 0 → 50.0 ± 1.96 · 0.7071 / √2 · 100 = 98.0 and SPL 0.8, 0 → 40.0 ± 78.4,
+    # both clipped to [0, 100]: a symmetric clip still reads ±, an asymmetric one as a range
     # 2-goal (one episode, no interval): PR 1/2 = 50.0; PPL 1/2 · 4 / 8 = 25.0
     assert markdown_table(rows) == "\n".join([
         "| Dataset | Episodes | SR / PR | SPL / PPL |",
         "|---|---|---|---|",
-        "| 1-goal hard | 2 | 50.0 ± 98.0 | 40.0 ± 78.4 |",
+        "| 1-goal hard | 2 | 50.0 ± 50.0 | 40.0 [0.0, 100.0] |",
         "| 2-goal | 1 | 50.0 | 25.0 |",
     ])
     # reference PPL of the 2-goal row: 1/2 · 2 / max(8, 2) = 0.125; steps are not scaled

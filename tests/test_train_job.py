@@ -29,6 +29,9 @@ def test_job_writes_metrics_checkpoints_and_config(uninterrupted):
     keys = set().union(*lines)
     assert {"bc/action_ce", "train/success", "train/policy", "ppo/sps", "bc/sps"} <= keys
     assert [x["step"] for x in lines] == [1, 2, 3, 4]
+    for stage, first in (("bc", 0), ("ppo", 2)):  # each stage's first logged update carries its start-up times
+        assert lines[first][f"{stage}/first_update_s"] > 0 and lines[first][f"{stage}/pool_build_s"] > 0
+        assert f"{stage}/first_update_s" not in lines[first + 1]
     assert (run_dir / "config.yaml").is_file()
     assert Checkpointer(run_dir / "checkpoints").latest_step() == 4
 

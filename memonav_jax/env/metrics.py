@@ -292,8 +292,13 @@ def records_from_batch(batch: EpisodeBatch, dataset: str = "") -> list[EpisodeRe
 # ----------------------------------------------------------------------------- summaries
 
 
-def mean_interval(values, config: SummaryConfig = SummaryConfig()) -> tuple[float, float, float]:
-    """(mean, low, high) of a (n,) sample; the interval is NaN for n < 2 under "normal"."""
+def mean_interval(values, config: SummaryConfig = SummaryConfig(),
+                  bounds: tuple[float, float] = (-math.inf, math.inf)) -> tuple[float, float, float]:
+    """(mean, low, high) of a (n,) sample; the interval is NaN for n < 2 under "normal".
+
+    bounds: the range the metric can take (e.g. (0, 1) for a rate); the normal interval is
+    clipped to it, so a success rate of 0.2 % never gets a negative lower end.
+    """
     values = np.asarray(values, np.float64)
     if values.ndim != 1 or values.size == 0:
         raise ValueError(f"values must be a non-empty 1-D array, got shape {values.shape}")
@@ -304,7 +309,7 @@ def mean_interval(values, config: SummaryConfig = SummaryConfig()) -> tuple[floa
         return mean, math.nan, math.nan
     z = statistics.NormalDist().inv_cdf(0.5 + config.confidence / 2)
     half = z * float(values.std(ddof=1)) / math.sqrt(values.size)
-    return mean, mean - half, mean + half
+    return mean, max(mean - half, bounds[0]), min(mean + half, bounds[1])
 
 
 def _bootstrap_interval(values: np.ndarray, config: SummaryConfig) -> tuple[float, float]:
@@ -322,7 +327,7 @@ def summarise(records: Sequence[EpisodeRecord] | EpisodeBatch,
     validated episode by episode).
 
     Returns {"episodes": E, key: mean, key + "_lo": low, key + "_hi": high} for every key in
-    PER_EPISODE_KEYS (rates in [0, 1], steps, metres).
+    PER_EPISODE_KEYS (rates in [0, 1], steps, metres); intervals are clipped to those ranges.
     """
     if not isinstance(config, SummaryConfig):
         raise ValueError(f"config must be a SummaryConfig, got {type(config).__name__}")
@@ -331,7 +336,7 @@ def summarise(records: Sequence[EpisodeRecord] | EpisodeBatch,
     per_episode = episode_metrics(batch_from_records(records))
     summary: dict = {"episodes": int(per_episode["sr"].shape[0])}
     for key in PER_EPISODE_KEYS:
-        mean, low, high = mean_interval(per_episode[key], config)
+        mean, low, high = mean_interval(per_episode[key], config, (0.0, 1.0) if key in PERCENT_KEYS else (0.0, math.inf))
         summary.update({key: mean, f"{key}_lo": low, f"{key}_hi": high})
     return summary
 
@@ -374,4 +379,6 @@ def _cell(summary: Mapping, key: str, percent: bool, digits: int) -> str:
     low, high = summary.get(f"{key}_lo", math.nan), summary.get(f"{key}_hi", math.nan)
     if math.isnan(low) or math.isnan(high):
         return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} ± {scale * (high - low) / 2:.{digits}f}"
+    if math.isclose(high - summary[key], summary[key] - low, rel_tol=1e-9, abs_tol=1e-12):
+        return f"{mean:.{digits}f} ± {scale * (high - low) / 2:.{digits}f}"
+    return f"{mean:.{digits}f} [{scale * low:.{digits}f}, {scale * high:.{digits}f}]"  # clipped to the range

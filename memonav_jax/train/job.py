@@ -222,15 +222,24 @@ def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState,
     bar = progress_bar(stage, total, start)
     params, pool_round, tick = None, None, time.perf_counter()
     steps_per_update = (cfg.bc.num_envs * cfg.bc.clip_len if stage == "bc" else cfg.ppo.num_envs * cfg.ppo.rollout_len)
+    timings = {}  # host-side seconds, logged with the next logged update
     for update in range(start + 1, total + 1):
         job.count_update()
         round_index = (update - 1) // cfg.pool.refresh_every
         if round_index != pool_round:
-            params, pool_round = job.params_for(round_index, purpose, job.train_bank, cfg.pool.kind, cfg.pool.size), round_index
+            t0 = time.perf_counter()
+            params = jax.block_until_ready(job.params_for(round_index, purpose, job.train_bank, cfg.pool.kind, cfg.pool.size))
+            pool_round = round_index
+            timings[f"{stage}/pool_build_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
         state, metrics, carry = step_fn(params, state, carry)
+        if update == start + 1:
+            jax.block_until_ready(state.params)
+            timings[f"{stage}/first_update_s"] = time.perf_counter() - t0  # compilation included
         logged = update % cfg.run.log_every == 0 or update == total
         if logged or update % cfg.eval.every == 0:
-            metrics = dict(metrics)
+            metrics = {**metrics, **timings}
+            timings = {}
             jax.block_until_ready(state.params)
             now = time.perf_counter()
             metrics[f"{stage}/sps"] = steps_per_update * (cfg.run.log_every if logged else 1) / (now - tick)
