@@ -8,6 +8,7 @@ import pytest
 from memonav_jax.agent.graph import (
     GATv2,
     GCN,
+    gather_rows,
     masked_softmax,
     neighbour_lists,
     normalized_adjacency,
@@ -254,6 +255,22 @@ def test_dense_equals_neighbours_values_and_grads(graph, gat_params, global_node
         np.testing.assert_allclose(out, ref_out, rtol=1e-5, atol=1e-6)
         for got, want in zip(jax.tree.leaves(grads), jax.tree.leaves(ref_grads)):
             np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_gather_rows_equals_indexing_in_value_and_gradient_without_a_scatter(dtype):
+    rng = np.random.default_rng(5)
+    values = jnp.asarray(rng.normal(size=(2, 6, 4)), dtype)
+    idx = jnp.asarray(rng.integers(0, 6, size=(2, 6, 3)), jnp.int32)
+    weights = jnp.asarray(rng.normal(size=(2, 6, 3, 4)), dtype)
+    indexing = lambda v: jax.vmap(lambda a, i: a[i])(v, idx)
+    np.testing.assert_array_equal(gather_rows(values, idx), indexing(values))
+    loss = lambda gather: lambda v: (gather(v).astype(jnp.float32) * weights).sum()
+    got = jax.grad(loss(lambda v: gather_rows(v, idx)))(values)
+    assert got.dtype == dtype
+    np.testing.assert_allclose(np.float32(got), np.float32(jax.grad(loss(indexing))(values)), **({"rtol": 3e-2, "atol": 1e-2} if dtype == jnp.bfloat16 else {"rtol": 1e-6}))
+    backward = str(jax.make_jaxpr(jax.grad(loss(lambda v: gather_rows(v, idx))))(values))
+    assert "scatter" not in backward and "dot_general" in backward
 
 
 def test_truncated_neighbours_differ_from_dense(graph, gat_params):

@@ -275,6 +275,16 @@ def hand_assembled_memonav(variables, obs, state, cfg):
                 distance_logit=head("distance_head", jnp.concatenate([f_cur, f_goal], -1)))
 
 
+def test_mlp_with_a_shared_input_equals_the_concatenated_call():
+    mlp = policy.MLP((16, 8))
+    x = jax.random.normal(jax.random.PRNGKey(1), (3, 5, 12))
+    shared = jax.random.normal(jax.random.PRNGKey(2), (3, 4))
+    full = jnp.concatenate([x, jnp.broadcast_to(shared[:, None], (3, 5, 4))], -1)
+    params = mlp.init(jax.random.PRNGKey(0), full)
+    chex.assert_trees_all_equal(params, mlp.init(jax.random.PRNGKey(0), x, shared=shared))
+    np.testing.assert_allclose(mlp.apply(params, x, shared=shared), mlp.apply(params, full), rtol=1e-5, atol=1e-6)
+
+
 def test_network_equals_the_pipeline_assembled_by_hand():
     cfg = MASK_CONFIGS["full_dense"]
     variables, obs, state = variables_of(cfg), random_obs(1), filled_state(cfg, 2)

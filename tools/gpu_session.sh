@@ -2,7 +2,7 @@
 # One GPU session: env benchmark, per-part and end-to-end training benchmarks, a short MemoNav run,
 # and evaluation timing.
 # Usage on the device:  OUT=/path bash tools/gpu_session.sh      (SMALL=1 for a CPU dry run)
-# Each step has its own time limit (T_ENV, T_PARTS, T_BENCH, T_RUN, T_EVAL; 0 skips the step) so
+# Each step has its own time limit (T_ENV, T_PIECES, T_PARTS, T_BENCH, T_RUN, T_EVAL; 0 skips it) so
 # the whole session fits one 10-minute command.
 set -u
 OUT=${OUT:-/tmp/gpu_out}
@@ -13,19 +13,22 @@ python3 -c "import jax; print(jax.devices())" > "$OUT/timings.txt" 2>&1
 if [ "$small" = 1 ]; then
   ENV_ARGS="--batch 8 --height 8 --width 32 --steps 2"
   TRAIN_CFG="configs/quick.yaml"; TRAIN_ARGS="--updates 1"; RUN_OVR="bc.updates=2 ppo.updates=2 pretrain.steps=2"
-  EVAL_OVR="--limit 8 scenes.num_boxes=64"; T_ENV=${T_ENV:-300}; T_PARTS=${T_PARTS:-600}
+  EVAL_OVR="--limit 8 scenes.num_boxes=64"; T_ENV=${T_ENV:-300}; T_PARTS=${T_PARTS:-600}; T_PIECES=${T_PIECES:-300}
+  PIECES_ARGS="--config configs/quick.yaml --panoramas 16 --envs 8 --repeats 1 --scenes 1"
   T_BENCH=${T_BENCH:-600}; T_RUN=${T_RUN:-900}; T_EVAL=${T_EVAL:-600}
   PARTS_ARGS="--config configs/quick.yaml --repeats 1 --scenes 1"
 else
   ENV_ARGS="--batch 4096 --steps 20"
   TRAIN_CFG="configs/memonav.yaml"; TRAIN_ARGS="--updates 3 agent.compute_dtype=bfloat16"
   RUN_OVR="agent.compute_dtype=bfloat16 pretrain.steps=300 bc.updates=120 ppo.updates=40 eval.every=100000 run.log_every=5 run.checkpoint_every=20"
-  EVAL_OVR=""; T_ENV=${T_ENV:-100}; T_PARTS=${T_PARTS:-0}; T_BENCH=${T_BENCH:-130}; T_RUN=${T_RUN:-230}
+  EVAL_OVR=""; T_ENV=${T_ENV:-100}; T_PARTS=${T_PARTS:-0}; T_BENCH=${T_BENCH:-300}; T_RUN=${T_RUN:-0}
+  T_PIECES=${T_PIECES:-120}; PIECES_ARGS="--config configs/memonav.yaml agent.compute_dtype=bfloat16"
   T_EVAL=${T_EVAL:-55}; PARTS_ARGS="--config configs/memonav.yaml --stages bc agent.compute_dtype=bfloat16"
 fi
 step() { local limit=$1; shift; [ "$limit" = 0 ] && { log "$1 skipped"; return; }; log "$1"; shift
           timeout "$limit" "$@"; log "rc=$?"; }
 step $T_ENV bench_env python3 tools/bench_env.py $ENV_ARGS > "$OUT/bench_env.jsonl" 2> "$OUT/bench_env.err"
+step $T_PIECES bench_pieces python3 tools/bench_pieces.py $PIECES_ARGS > "$OUT/bench_pieces.jsonl" 2>> "$OUT/bench_env.err"
 step $T_PARTS bench_parts python3 tools/bench_parts.py $PARTS_ARGS > "$OUT/bench_parts.jsonl" 2>> "$OUT/bench_env.err"
 step $T_BENCH bench_train python3 tools/bench_train.py --config $TRAIN_CFG $TRAIN_ARGS > "$OUT/bench_train.jsonl" 2>> "$OUT/bench_env.err"
 [ "$T_RUN" = 0 ] && exit 0

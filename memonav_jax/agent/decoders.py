@@ -11,6 +11,10 @@ The returned attention is the head average of the softmax weights *before* dropo
 returns them after dropout in training; only evaluation-time weights feed forgetting, where the
 two agree).  Masked tokens get weight exactly 0 and cannot influence the output; a row with no
 valid token attends to nothing (output = LN of the query plus projection biases), never NaN.
+
+With one query the key and value projections need not touch every token (same parameters, same
+function up to rounding): q·(W_k t + b_k) = (W_kᵀq)·t + q·b_k and Σ α (W_v t + b_v) =
+W_v(Σ α t) + (Σ α) b_v, so the N×D×D projections become one D×D product per head and query.
 """
 
 from __future__ import annotations
@@ -18,11 +22,27 @@ from __future__ import annotations
 from typing import Any
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from memonav_jax.agent.graph import masked_softmax
 
 LAYER_NORM_EPSILON = 1e-5  # PyTorch's default
+
+
+class Projection(nn.Module):
+    """The parameters of an `nn.Dense(features, kernel_init=...)` (same names, shapes and
+    initialisation), for callers that apply the kernel in another order than x·W + b."""
+
+    in_features: int
+    features: int
+    kernel_init: Any = nn.initializers.xavier_uniform()
+
+    @nn.compact
+    def __call__(self):
+        """-> (kernel (in_features, features), bias (features,)) float32."""
+        kernel = self.param("kernel", self.kernel_init, (self.in_features, self.features))
+        return kernel, self.param("bias", nn.initializers.zeros, (self.features,))
 
 
 class AttentionDecoder(nn.Module):
@@ -65,21 +85,31 @@ class AttentionDecoder(nn.Module):
         Dropout (needs a 'dropout' rng) only when ``train``.
         """
         self._check(query, tokens, token_mask)
-        batch, count = token_mask.shape
-        head_dim = self.dim // self.heads
+        batch, head_dim = token_mask.shape[0], self.dim // self.heads
         q = self._dense(self.dim, "query")(query).reshape(batch, self.heads, head_dim)
-        k = self._dense(self.dim, "key")(tokens).reshape(batch, count, self.heads, head_dim)
-        v = self._dense(self.dim, "value")(tokens).reshape(batch, count, self.heads, head_dim)
-        logits = jnp.einsum("bhd,bnhd->bhn", q, k) / jnp.sqrt(jnp.float32(head_dim))
-        weights = masked_softmax(logits, token_mask[:, None, :])
-        dropped = nn.Dropout(self.dropout)(weights, deterministic=not train).astype(v.dtype)
-        attended = jnp.einsum("bhn,bnhd->bhd", dropped, v).reshape(batch, self.dim)
+        weights, attended = self._attend(q, tokens.astype(self.dtype), token_mask, train)
         attended = self._dense(self.dim, "attention_out")(attended)
         x = self._post_norm(query, attended, train, "attention_norm")
         hidden = nn.relu(self._dense(self.ffn, "ffn_in")(x))
         hidden = nn.Dropout(self.dropout)(hidden, deterministic=not train)
         y = self._post_norm(x, self._dense(self.dim, "ffn_out")(hidden), train, "ffn_norm")
         return y.astype(jnp.float32), weights.mean(axis=1)
+
+    def _attend(self, q, tokens, token_mask, train):
+        """Per-head softmax weights (B, H, N) over the tokens and the attended values (B, dim)."""
+        heads, head_dim, features = self.heads, self.dim // self.heads, tokens.shape[-1]
+        k_kernel, k_bias = Projection(features, self.dim, name="key")()
+        v_kernel, v_bias = Projection(features, self.dim, name="value")()
+        cast = lambda x: x.astype(self.dtype)
+        q_keys = jnp.einsum("fhd,bhd->bhf", cast(k_kernel).reshape(features, heads, head_dim), q)
+        offset = jnp.einsum("hd,bhd->bh", cast(k_bias).reshape(heads, head_dim), q)
+        logits = jnp.einsum("bnf,bhf->bhn", tokens, q_keys) + offset[..., None]
+        weights = masked_softmax(logits / jnp.sqrt(jnp.float32(head_dim)), token_mask[:, None, :])
+        dropped = nn.Dropout(self.dropout)(weights, deterministic=not train)
+        pooled = jnp.einsum("bhn,bnf->bhf", dropped.astype(tokens.dtype), tokens)
+        attended = jnp.einsum("bhf,fhd->bhd", pooled, cast(v_kernel).reshape(features, heads, head_dim))
+        attended = attended + dropped.sum(-1)[..., None].astype(attended.dtype) * cast(v_bias).reshape(heads, head_dim)
+        return weights, attended.reshape(q.shape[0], self.dim)
 
     def _post_norm(self, residual, update, train, name):
         update = nn.Dropout(self.dropout)(update, deterministic=not train)

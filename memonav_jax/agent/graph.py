@@ -15,9 +15,11 @@ GATv2 has two implementations with identical parameters:
   nodes' last-visit step, so the most recently visited neighbours are kept.  With
   K ≥ max degree + 1 both implementations compute the same function.
 
-The neighbour features are gathered either by a one-hot matmul (``gather="onehot"``, default)
-or by indexing (``gather="index"``).  Same values; but the backward of an indexing gather is a
-scatter-add, measured 8× slower on an H100 than the one-hot einsum (DESIGN.md).
+The neighbour features are gathered by indexing in both methods; they differ in the backward.
+``gather="index"`` differentiates the indexing, a scatter-add, measured 8× slower on an H100 than
+a one-hot einsum (DESIGN.md); ``gather="onehot"`` (default) sends the gradient back through the
+one-hot matmul instead (`gather_rows`), so neither pass pays the other's price (the forward no
+longer spends N·K·N·D multiply-adds on a one-hot product).  Same values and gradients.
 
 The LTM (global node) is appended as node N by `with_global_node`, linked to every retained
 node and never to padded or forgotten slots.  This departs from the reference (REFERENCE.md
@@ -29,11 +31,13 @@ map node gets the global node as one extra, always-present neighbour slot — O(
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 GATV2_IMPLS = ("neighbours", "dense")
@@ -166,14 +170,14 @@ class Neighbourhood:
     Fields (M = map nodes, K = list width):
       idx:         (B, M, K) int32, slot 0 the node itself; unused entries point at the node.
       mask:        (B, M, K) bool.
-      onehot:      (B, M, K, M) one-hot of idx for the matmul gather, or None (index gather).
+      onehot_backward: static; True: gradients flow back through a one-hot product (`gather_rows`).
       global_link: (B, M) bool, map node i also attends to the global node; None without one.
       global_row:  (B, M + 1) bool, whom the global node attends to (itself last); or None.
     """
 
     idx: jnp.ndarray
     mask: jnp.ndarray
-    onehot: jnp.ndarray | None = None
+    onehot_backward: bool = struct.field(pytree_node=False, default=True)
     global_link: jnp.ndarray | None = None
     global_row: jnp.ndarray | None = None
 
@@ -220,7 +224,7 @@ def build_neighbourhood(adjacency, node_mask, max_degree, priority, gather, glob
     """
     if not global_node:
         idx, mask = neighbour_lists(adjacency, node_mask, max_degree, priority)
-        return Neighbourhood(idx, mask, _onehot(idx, gather, node_mask.shape[1]))
+        return Neighbourhood(idx, mask, gather == "onehot")
     maps = node_mask.shape[1] - 1
     if priority is not None and priority.shape[1] == maps + 1:
         priority = priority[:, :maps]
@@ -231,20 +235,43 @@ def build_neighbourhood(adjacency, node_mask, max_degree, priority, gather, glob
     return Neighbourhood(
         idx,
         mask,
-        _onehot(idx, gather, maps),
+        gather == "onehot",
         global_link=allowed[:, :maps, maps],
         global_row=allowed[:, maps],
     )
 
 
-def _onehot(idx, gather, nodes):
-    return jax.nn.one_hot(idx, nodes, dtype=jnp.float32) if gather == "onehot" else None
+def gather_rows(values: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
+    """values (B, M, D), idx (B, N, K) int in [0, M) -> (B, N, K, D) = values[b, idx[b, i, k]].
+
+    The forward indexes; the backward is the one-hot product onehot(idx)ᵀ · g, not a scatter-add.
+    """
+    return _gather_rows(values, idx, values.shape[1])
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _gather_rows(values, idx, rows: int):
+    return jax.vmap(lambda v, i: v[i])(values, idx)
+
+
+def _gather_rows_fwd(values, idx, rows):
+    return _gather_rows(values, idx, rows), (idx, jnp.zeros((0,), values.dtype))
+
+
+def _gather_rows_bwd(rows, residual, grad):
+    idx, like = residual
+    onehot = jax.nn.one_hot(idx, rows, dtype=grad.dtype)
+    values_grad = jnp.einsum("bikm,bikd->bmd", onehot, grad).astype(like.dtype)
+    return values_grad, np.zeros(idx.shape, jax.dtypes.float0)
+
+
+_gather_rows.defvjp(_gather_rows_fwd, _gather_rows_bwd)
 
 
 def gather_neighbours(values: jnp.ndarray, hood: Neighbourhood) -> jnp.ndarray:
     """values (B, M, D) -> (B, M, K, D): row k of node i is values[idx[i, k]]."""
-    if hood.onehot is not None:
-        return jnp.einsum("bikm,bmd->bikd", hood.onehot.astype(values.dtype), values)
+    if hood.onehot_backward:
+        return gather_rows(values, hood.idx)
     return jax.vmap(lambda v, i: v[i])(values, hood.idx)
 
 

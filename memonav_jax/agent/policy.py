@@ -54,7 +54,7 @@ from flax import struct
 
 from memonav_jax.agent import memory as graph_memory
 from memonav_jax.agent.agent_config import AgentConfig
-from memonav_jax.agent.decoders import AttentionDecoder
+from memonav_jax.agent.decoders import AttentionDecoder, Projection
 from memonav_jax.agent.encoders import VisualEncoder
 from memonav_jax.agent.graph import (GATv2, GCN, sinusoidal_time_encoding, split_global_node,
                                      with_global_node)
@@ -132,13 +132,28 @@ class MLP(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
-        """x (..., D_in) -> (..., features[-1])."""
+    def __call__(self, x: jnp.ndarray, shared: jnp.ndarray | None = None) -> jnp.ndarray:
+        """x (..., D_in) -> (..., features[-1]).
+
+        shared: optional (B, D_s) input common to every row of x (B, N, D_in); the result is the
+        MLP of concat([x, broadcast(shared)], -1), with the first layer's shared half computed once
+        per env instead of once per row (same parameters as the concatenated call).
+        """
         for i, width in enumerate(self.features):
-            x = nn.Dense(width, dtype=self.dtype, name=f"dense{i}")(x)
+            if i == 0 and shared is not None:
+                x = self._first_layer_with_shared(x, shared, width)
+            else:
+                x = nn.Dense(width, dtype=self.dtype, name=f"dense{i}")(x)
             if i < len(self.features) - 1 or self.final_relu:
                 x = nn.relu(x)
         return x
+
+    def _first_layer_with_shared(self, x, shared, width):
+        rows = x.shape[-1]
+        kernel, bias = Projection(rows + shared.shape[-1], width, nn.initializers.lecun_normal(), name="dense0")()
+        kernel, bias = kernel.astype(self.dtype), bias.astype(self.dtype)
+        common = shared.astype(self.dtype) @ kernel[rows:] + bias
+        return x.astype(self.dtype) @ kernel[:rows] + common[:, None]
 
 
 class MemoNavNet(nn.Module):
@@ -233,8 +248,7 @@ class MemoNavNet(nn.Module):
         adjacency = jax.vmap(graph_memory.retained_adjacency)(mem)
         time_code = sinusoidal_time_encoding(state.step[:, None] - mem.last_visit, self.cfg.embed_dim,
                                              self.cfg.time_table)
-        goal = jnp.broadcast_to(e_goal[:, None], mem.features.shape[:2] + e_goal.shape[-1:])
-        nodes = self.goal_fusion(jnp.concatenate([mem.features + time_code, goal], axis=-1))
+        nodes = self.goal_fusion(mem.features + time_code, shared=e_goal)
         nodes_out, ltm_out = self._working_memory(nodes, adjacency, mask, mem.last_visit, state.ltm,
                                                   episode_start, train)
         keys, key_mask = self._decoder_keys(nodes_out + time_code, ltm_out, mask)
