@@ -275,6 +275,19 @@ def gather_neighbours(values: jnp.ndarray, hood: Neighbourhood) -> jnp.ndarray:
     return jax.vmap(lambda v, i: v[i])(values, hood.idx)
 
 
+def aggregate(alpha: jnp.ndarray, near: jnp.ndarray, values: jnp.ndarray, hood: Neighbourhood) -> jnp.ndarray:
+    """Σ_k alpha[b, i, k] · values[b, idx[b, i, k]]: alpha (B, M, K), near (B, M, K, D) the
+    gathered values, values (B, M, D) -> (B, M, D).
+
+    With `onehot_backward` the weights are first scattered into a dense (B, M, M) matrix and
+    multiplied with values: no pass over the K-times larger `near`, in either direction.
+    """
+    if not hood.onehot_backward:
+        return jnp.einsum("bik,bikd->bid", alpha, near)
+    onehot = jax.nn.one_hot(hood.idx, values.shape[1], dtype=alpha.dtype)
+    return jnp.einsum("bim,bmd->bid", jnp.einsum("bik,bikm->bim", alpha, onehot), values)
+
+
 class GATv2Layer(nn.Module):
     """One single-head GATv2 layer (PyG GATv2Conv semantics, REFERENCE.md §7.2).
 
@@ -316,7 +329,7 @@ class GATv2Layer(nn.Module):
         if hood.global_link is not None:
             return self._with_global(source, target, near, logits, hood, train)
         alpha = self._weights(logits, hood.mask, train).astype(near.dtype)
-        return jnp.einsum("bik,bikd->bid", alpha, near) + self.bias
+        return aggregate(alpha, near, source[:, :maps], hood) + self.bias
 
     def _with_global(self, source, target, near, logits, hood, train):
         """Map nodes: K list slots + the global node as one extra slot; global node: a dense row."""
@@ -326,7 +339,7 @@ class GATv2Layer(nn.Module):
         mask = jnp.concatenate([hood.mask, hood.global_link[..., None]], axis=-1)
         alpha = self._weights(jnp.concatenate([logits, to_glob[..., None]], -1), mask, train)
         alpha = alpha.astype(near.dtype)
-        out_maps = jnp.einsum("bik,bikd->bid", alpha[..., :-1], near)
+        out_maps = aggregate(alpha[..., :-1], near, source[:, :maps], hood)
         out_maps = out_maps + alpha[..., -1:] * glob_src[:, None]
         glob_alpha = self._weights(self._logits(glob_tgt[:, None], source), hood.global_row, train)
         out_glob = jnp.einsum("bj,bjd->bd", glob_alpha.astype(source.dtype), source)
