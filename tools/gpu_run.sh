@@ -3,14 +3,15 @@
 # calls: a warm device machine keeps /tmp between calls, so `resume` continues the same run from
 # its last checkpoint with the compilation cache of `start`.
 # Usage on the device:  OUT=/path bash tools/gpu_run.sh start|resume      (EVAL=1: evaluate after)
-# EXTRA="bc.updates=250 ppo.updates=60" appends overrides; give `resume` the same EXTRA (a resumed
-# run must have the config it was started with).
+# The defaults make 10.0 M env-steps: BC 330 updates × 256 clips × 100 steps (8.45 M) + PPO 24
+# updates × 1024 envs × 64 steps (1.57 M).  EXTRA="..." appends overrides; give `resume` the same
+# EXTRA (a resumed run must have the config it was started with).
 set -u
 phase=${1:?start or resume}
 OUT=${OUT:-/tmp/gpu_out}; RUN=${RUN:-/tmp/run10m}; T_TRAIN=${T_TRAIN:-560}; T_EVAL=${T_EVAL:-80}
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache PYTHONUNBUFFERED=1
 mkdir -p "$OUT"
-OVR="agent.compute_dtype=bfloat16 pretrain.steps=250 bc.updates=300 ppo.updates=40 eval.every=100000
+OVR="agent.compute_dtype=bfloat16 pretrain.steps=250 bc.updates=330 ppo.updates=24 ppo.minibatches=4 eval.every=100000
      run.log_every=5 run.checkpoint_every=15 ${EXTRA:-}"
 log() { echo "[$(date +%H:%M:%S)] $*" | tee -a "$OUT/timings_$phase.txt"; }
 flag=""
