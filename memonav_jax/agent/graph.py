@@ -19,7 +19,8 @@ The neighbour features are gathered by indexing in both methods; they differ in 
 ``gather="index"`` differentiates the indexing, a scatter-add, measured 8× slower on an H100 than
 a one-hot einsum (DESIGN.md); ``gather="onehot"`` (default) sends the gradient back through the
 one-hot matmul instead (`gather_rows`), so neither pass pays the other's price (the forward no
-longer spends N·K·N·D multiply-adds on a one-hot product).  Same values and gradients.
+longer spends N·K·N·D multiply-adds on a one-hot product), and the attention-weighted sum then
+runs through a dense (N, N) weight matrix (`aggregate`).  Same values and gradients.
 
 The LTM (global node) is appended as node N by `with_global_node`, linked to every retained
 node and never to padded or forgotten slots.  This departs from the reference (REFERENCE.md
