@@ -60,6 +60,24 @@ def test_resume_with_another_config_is_refused(uninterrupted):
         job_lib.Job(tiny_config(STAGES, "ppo.lr=1e-3"), run_dir, resume=True, tensorboard=False)
 
 
+def test_resume_may_lengthen_the_current_and_later_stages(tmp_path):
+    cfg = tiny_config(STAGES)
+    assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=1) is None  # stops inside BC
+    longer = tiny_config(STAGES, f"bc.updates={cfg.bc.updates + 1}", f"ppo.updates={cfg.ppo.updates + 1}")
+    job_lib.run(longer, tmp_path, resume=True, tensorboard=False)
+    meta = Checkpointer(tmp_path / "checkpoints").read_meta()
+    assert (meta["stage"], meta["stage_update"], meta["completed"]) == ("ppo", cfg.ppo.updates + 1, True)
+
+
+def test_resume_may_not_change_a_finished_stage_or_go_below_the_checkpoint(uninterrupted):
+    run_dir, _, _ = uninterrupted  # its latest checkpoint is PPO's last update
+    cfg = tiny_config(STAGES)
+    with pytest.raises(CheckpointError, match="bc.updates differ"):
+        job_lib.Job(tiny_config(STAGES, f"bc.updates={cfg.bc.updates + 1}"), run_dir, resume=True, tensorboard=False)
+    with pytest.raises(CheckpointError, match="past the"):
+        job_lib.Job(tiny_config(STAGES, f"ppo.updates={cfg.ppo.updates - 1}"), run_dir, resume=True, tensorboard=False)
+
+
 def test_a_fresh_run_never_overwrites_an_existing_run(uninterrupted):
     run_dir, _, _ = uninterrupted
     with pytest.raises(CheckpointError, match="already holds checkpoints"):

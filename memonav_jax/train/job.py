@@ -37,8 +37,32 @@ class Preempted(Exception):
     """Raised internally when `stop_after` updates have run (simulated preemption)."""
 
 
+LENGTH_KEYS = {"pretrain": "pretrain.steps", "bc": "bc.updates", "ppo": "ppo.updates"}
+BOOKKEEPING_KEYS = frozenset({"run.log_every", "run.checkpoint_every", "eval.every"})
+
+
 def stage_lengths(cfg: Config) -> dict[str, int]:
     return {"pretrain": cfg.pretrain.steps, "bc": cfg.bc.updates, "ppo": cfg.ppo.updates}
+
+
+def changed_keys(old: dict, new: dict, prefix: str = "") -> set[str]:
+    """Dotted keys whose values differ between two nested config dicts."""
+    keys = set()
+    for name in set(old) | set(new):
+        a, b, key = old.get(name), new.get(name), f"{prefix}{name}"
+        if isinstance(a, dict) and isinstance(b, dict):
+            keys |= changed_keys(a, b, f"{key}.")
+        elif a != b:
+            keys.add(key)
+    return keys
+
+
+def resumable_keys(cfg: Config, stage: str) -> frozenset[str]:
+    """Config keys a run resumed inside `stage` may change: the lengths of that stage and the
+    later ones (earlier lengths fix the global step numbering), and logging/checkpoint cadence."""
+    stages = list(cfg.run.stages)
+    later = stages[stages.index(stage):] if stage in stages else []
+    return BOOKKEEPING_KEYS | {LENGTH_KEYS[s] for s in later}
 
 
 class Job:
@@ -77,9 +101,18 @@ class Job:
             raise CheckpointError(f"--resume given but {self.checkpoints.directory} holds no checkpoint")
         meta = self.checkpoints.read_meta()
         saved = meta.get("config")
-        if saved is not None and saved != configlib.to_dict(self.cfg):
-            raise CheckpointError("the checkpoint was written with another config; resume with the run's own "
-                                  f"config ({self.run_dir / 'config.yaml'}) or start a new run directory")
+        if saved is not None:
+            changed = changed_keys(saved, configlib.to_dict(self.cfg)) - resumable_keys(self.cfg, meta["stage"])
+            if changed:
+                raise CheckpointError(
+                    f"the checkpoint was written with another config ({', '.join(sorted(changed))} differ); resume "
+                    f"with the run's own config ({self.run_dir / 'config.yaml'}) or start a new run directory "
+                    "(a resumed run may change only the lengths of its current and later stages and run.log_every, "
+                    "run.checkpoint_every, eval.every)")
+            length = stage_lengths(self.cfg)[meta["stage"]]
+            if length < meta["stage_update"]:
+                raise CheckpointError(f"the checkpoint is at {meta['stage']} update {meta['stage_update']}, past the "
+                                      f"{length} updates this config gives that stage")
         return meta
 
     def _stage_offsets(self) -> dict[str, int]:
@@ -135,16 +168,19 @@ class Job:
         return world.episode_params(self.env, bank, kind, count, seed)
 
 
+# Initialisation is jitted so that it is one compilation, which the persistent compilation cache
+# keeps for a resumed run (op-by-op init compiles hundreds of small kernels on every start).
 def fresh_policy(cfg: Config, key):
     pano = cfg.env.panorama
-    return policy.init_params(cfg.agent, key, obs_shape=(pano.height, pano.width))
+    init = jax.jit(policy.init_params, static_argnums=(0, 2))
+    return init(cfg.agent, key, (pano.height, pano.width))
 
 
 def fresh_loc(actor: Actor, cfg: Config, key):
     pano = cfg.env.panorama
     rgb = jnp.zeros((1, pano.height, pano.width, 3), jnp.uint8)
     depth = jnp.zeros((1, pano.height, pano.width, 1), jnp.float32)
-    return actor.loc_net.init(key, rgb, depth)
+    return jax.jit(actor.loc_net.init)(key, rgb, depth)
 
 
 def run_pretrain(job: Job, loc_variables):
