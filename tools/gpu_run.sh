@@ -2,10 +2,11 @@
 # The >= 10 M env-step MemoNav run (F_loc pretraining -> BC -> PPO) on one GPU, over two device
 # calls: a warm device machine keeps /tmp between calls, so `resume` continues the same run from
 # its last checkpoint with the compilation cache of `start`.
-# Usage on the device:  OUT=/path bash tools/gpu_run.sh start|resume      (EVAL=1: evaluate after)
+# Usage on the device:  OUT=/path bash tools/gpu_run.sh start|resume      (EVAL=1: evaluate after,
+# on the datasets EVAL_SETS names, default "val_1goal_hard val_4goal")
 # The defaults make 10.0 M env-steps: BC 330 updates × 256 clips × 100 steps (8.45 M) + PPO 24
 # updates × 1024 envs × 64 steps (1.57 M).  EXTRA="..." appends overrides; give `resume` the same
-# EXTRA (a resumed run must have the config it was started with).
+# EXTRA, except that the lengths of the current and later stages (bc.updates, ppo.updates) may change.
 set -u
 phase=${1:?start or resume}
 OUT=${OUT:-/tmp/gpu_out}; RUN=${RUN:-/tmp/run10m}; T_TRAIN=${T_TRAIN:-560}; T_EVAL=${T_EVAL:-80}
@@ -25,7 +26,7 @@ timeout "$T_TRAIN" python3 -m memonav_jax.train --config configs/memonav.yaml --
 log "train rc=$?"
 cp "$RUN/metrics.jsonl" "$RUN/config.yaml" "$OUT/" 2>/dev/null
 if [ "${EVAL:-0}" = 1 ]; then
-  for set in val_1goal_hard val_4goal; do
+  for set in ${EVAL_SETS:-val_1goal_hard val_4goal}; do
     start=$(date +%s.%N)
     timeout "$T_EVAL" python3 -m memonav_jax.evaluate --checkpoint "$RUN" --episodes "data/episodes/$set.json" \
         --noise --out "$OUT/eval_$set.json" >> "$OUT/train_$phase.txt" 2>&1
