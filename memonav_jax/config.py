@@ -134,9 +134,12 @@ class RunConfig:
     checkpoint_every: int = 100
     keep_checkpoints: int = 3
     devices: int = 0  # 0 = all visible devices
+    time_limit_s: float = 0.0  # > 0: checkpoint and stop after this many seconds (continue with --resume)
 
     def __post_init__(self):
         _positive("run", self, "log_every", "checkpoint_every", "keep_checkpoints")
+        if self.time_limit_s < 0:
+            raise ValueError(f"run.time_limit_s must be >= 0 (0 = no limit), got {self.time_limit_s}")
         if self.devices < 0:
             raise ValueError(f"run.devices must be >= 0 (0 = all), got {self.devices}")
         if not self.stages:

@@ -60,6 +60,15 @@ def test_resume_with_another_config_is_refused(uninterrupted):
         job_lib.Job(tiny_config(STAGES, "ppo.lr=1e-3"), run_dir, resume=True, tensorboard=False)
 
 
+def test_time_limit_checkpoints_and_stops_then_resume_is_identical(uninterrupted, tmp_path):
+    _, variables, _ = uninterrupted
+    assert job_lib.run(tiny_config(STAGES, "run.time_limit_s=1e-6", "run.checkpoint_every=100"), tmp_path, tensorboard=False) is None
+    meta = Checkpointer(tmp_path / "checkpoints").read_meta()
+    assert (meta["stage"], meta["stage_update"]) == ("bc", 1)  # saved at once, off the checkpoint cadence
+    resumed, _ = job_lib.run(tiny_config(STAGES), tmp_path, resume=True, tensorboard=False)
+    assert_trees_equal(resumed, variables)
+
+
 def test_resume_may_lengthen_the_current_and_later_stages(tmp_path):
     cfg = tiny_config(STAGES)
     assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=1) is None  # stops inside BC

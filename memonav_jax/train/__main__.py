@@ -47,13 +47,17 @@ def main(argv=None) -> int:
 
     parallel.initialize_distributed()
     try:
-        job.run(cfg, run_dir, resume=args.resume, tensorboard=not args.no_tensorboard)
+        result = job.run(cfg, run_dir, resume=args.resume, tensorboard=not args.no_tensorboard)
     except (CheckpointError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except job.TrainingDiverged as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 3
+    if result is None:
+        print(f"stopped at run.time_limit_s={cfg.run.time_limit_s:g} with a checkpoint; continue with: "
+              f"python -m memonav_jax.train --config {run_dir}/config.yaml --run-dir {run_dir} --resume")
+        return 0
     print(f"done: {run_dir}")
     return 0
 

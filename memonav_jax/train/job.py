@@ -38,7 +38,7 @@ class Preempted(Exception):
 
 
 LENGTH_KEYS = {"pretrain": "pretrain.steps", "bc": "bc.updates", "ppo": "ppo.updates"}
-BOOKKEEPING_KEYS = frozenset({"run.log_every", "run.checkpoint_every", "eval.every"})
+BOOKKEEPING_KEYS = frozenset({"run.log_every", "run.checkpoint_every", "run.time_limit_s", "eval.every"})
 
 
 def stage_lengths(cfg: Config) -> dict[str, int]:
@@ -72,6 +72,7 @@ class Job:
                  stop_after: int | None = None):
         self.cfg = cfg
         self.updates_left = stop_after
+        self.started = time.monotonic()
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.checkpoints = Checkpointer(self.run_dir / "checkpoints", keep=cfg.run.keep_checkpoints)
@@ -160,6 +161,11 @@ class Job:
             if self.updates_left < 0:
                 raise Preempted()
 
+    def out_of_time(self) -> bool:
+        """True once `run.time_limit_s` (when set) has passed since the job started."""
+        limit = self.cfg.run.time_limit_s
+        return limit > 0 and time.monotonic() - self.started > limit
+
     def log(self, stage: str, update: int, metrics: dict) -> dict:
         return self.logger.log(self.offsets[stage] + update, metrics)
 
@@ -205,9 +211,12 @@ def run_pretrain(job: Job, loc_variables):
             plain = job.log("pretrain", step, metrics)
             job.check_finite("pretrain", step, plain)
             bar.set_postfix(short_postfix(plain, ("pretrain/loss", "pretrain/val_recall_at_1")))
-        if step % cfg.run.checkpoint_every == 0 or step == pcfg.steps:
+        out_of_time = job.out_of_time()
+        if step % cfg.run.checkpoint_every == 0 or step == pcfg.steps or out_of_time:
             job.save("pretrain", step, state, completed=step == pcfg.steps)
         bar.update(1)
+        if out_of_time and step < pcfg.steps:
+            raise Preempted()
     bar.close()
     return state.variables
 
@@ -285,13 +294,16 @@ def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState,
             plain = job.log(stage, update, metrics)
             job.check_finite(stage, update, plain)
             bar.set_postfix(short_postfix(plain, shown + (f"{stage}/sps", "eval/success")))
-        if update % cfg.run.checkpoint_every == 0 or update == total:
+        out_of_time = job.out_of_time()
+        if update % cfg.run.checkpoint_every == 0 or update == total or out_of_time:
             if not bool(all_finite(state.params)):
                 raise TrainingDiverged(f"{stage} update {update}: parameters became non-finite; training stopped and "
                                        f"the last good checkpoint in {job.checkpoints.directory} is kept")
             job.save(stage, update, state if carry is None else (state, carry), completed=update == total,
                      policy={"variables": state.variables, "loc_variables": state.loc_variables})
         bar.update(1)
+        if out_of_time and update < total:
+            raise Preempted()
     bar.close()
     return state.variables, state.loc_variables
 
@@ -301,7 +313,8 @@ def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: boo
     """Runs every stage of `cfg.run.stages`. Returns (policy variables, F_loc variables).
 
     `stop_after` stops the job (returning None) after that many updates in this call, as a
-    preemption would; `resume=True` then continues from the latest checkpoint.
+    preemption would, and so does `run.time_limit_s` (after checkpointing); `resume=True` then
+    continues from the latest checkpoint.
     """
     job = Job(cfg, run_dir, resume=resume, tensorboard=tensorboard, stop_after=stop_after)
     try:
