@@ -137,3 +137,20 @@ def test_pretrain_stage_reports_recall(tmp_path):
     lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert 0.0 <= lines[-1]["pretrain/val_recall_at_1"] <= 1.0
     assert jax.tree_util.tree_leaves(lines)
+
+
+def test_pool_rounds_prefetch_the_next_round_and_return_each_round_as_built():
+    built = []
+
+    def build(round_index):
+        built.append(round_index)
+        return {"round": jax.numpy.asarray(round_index)}
+
+    pools = job_lib.PoolRounds(build, last_round=2)
+    try:
+        assert int(pools.get(0)["round"]) == 0
+        assert int(pools.get(1)["round"]) == 1  # was built in the background after round 0
+        assert int(pools.get(2)["round"]) == 2
+    finally:
+        pools.close()
+    assert built == [0, 1, 2]  # each round once, none past the last

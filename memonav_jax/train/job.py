@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -96,6 +97,7 @@ class Job:
                                 resume_step=self.checkpoints.latest_step() if resume else None)
         self.offsets = self._stage_offsets()
         self.key = jax.random.PRNGKey(cfg.run.seed)
+        self._val_params = None
 
     def _resume_meta(self) -> dict | None:
         if self.checkpoints.latest_step() is None:
@@ -173,6 +175,35 @@ class Job:
         seed = world.pool_seed(self.cfg.run.seed, pool_round, purpose)
         return world.episode_params(self.env, bank, kind, count, seed)
 
+    def val_params(self):
+        """The fixed val pool of `eval.episodes` episodes (built once per job)."""
+        if self._val_params is None:
+            ecfg = self.cfg.eval
+            self._val_params = self.params_for(0, 9, self.val_bank, ecfg.kind, ecfg.episodes)
+        return self._val_params
+
+
+class PoolRounds:
+    """The training pools of successive rounds; while round r trains, round r + 1 is built in a
+    background thread, so the host's episode sampling and the pool's goal panoramas overlap the
+    device's updates.  `build(r)` must be deterministic in r (pools are seeded by round)."""
+
+    def __init__(self, build, last_round: int):
+        self._build, self._last = build, last_round
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pool")
+        self._pending = {}
+
+    def get(self, round_index: int):
+        """The env params of pool `round_index`, waiting for its build if needed."""
+        future = self._pending.pop(round_index, None) or self._executor.submit(self._build, round_index)
+        params = jax.block_until_ready(future.result())
+        if round_index < self._last:
+            self._pending[round_index + 1] = self._executor.submit(self._build, round_index + 1)
+        return params
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)
+
 
 # Initialisation is jitted so that it is one compilation, which the persistent compilation cache
 # keeps for a resumed run (op-by-op init compiles hundreds of small kernels on every start).
@@ -223,9 +254,8 @@ def run_pretrain(job: Job, loc_variables):
 
 def validate(job: Job, variables, loc_variables, step: int) -> dict:
     """Val SR/SPL on a fixed pool of `eval.episodes` episodes."""
-    ecfg = job.cfg.eval
-    params = job.params_for(0, 9, job.val_bank, ecfg.kind, ecfg.episodes)
-    res = evaluate_pool(job.actor, variables, loc_variables, params, jax.random.PRNGKey(step), greedy=ecfg.greedy)
+    res = evaluate_pool(job.actor, variables, loc_variables, job.val_params(), jax.random.PRNGKey(step),
+                        greedy=job.cfg.eval.greedy)
     return {"eval/success": res["success"].mean(), "eval/spl": res["spl"].mean(), "eval/steps": res["steps"].mean()}
 
 
@@ -264,48 +294,67 @@ def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState,
     """The host loop shared by BC and PPO: pool refresh, update, log, validate, checkpoint."""
     cfg = job.cfg
     purpose = {"bc": 2, "ppo": 3}[stage]
+    pools = PoolRounds(lambda r: job.params_for(r, purpose, job.train_bank, cfg.pool.kind, cfg.pool.size),
+                       last_round=(total - 1) // cfg.pool.refresh_every)
     bar = progress_bar(stage, total, start)
-    params, pool_round, tick = None, None, time.perf_counter()
-    steps_per_update = (cfg.bc.num_envs * cfg.bc.clip_len if stage == "bc" else cfg.ppo.num_envs * cfg.ppo.rollout_len)
-    timings = {}  # host-side seconds, logged with the next logged update
-    for update in range(start + 1, total + 1):
-        job.count_update()
-        round_index = (update - 1) // cfg.pool.refresh_every
-        if round_index != pool_round:
+    params, pool_round, meter = None, None, Meter(stage, cfg)
+    try:
+        for update in range(start + 1, total + 1):
+            job.count_update()
+            round_index = (update - 1) // cfg.pool.refresh_every
+            if round_index != pool_round:
+                t0 = time.perf_counter()
+                params, pool_round = pools.get(round_index), round_index
+                meter.timings[f"{stage}/pool_build_s"] = time.perf_counter() - t0  # waiting included
             t0 = time.perf_counter()
-            params = jax.block_until_ready(job.params_for(round_index, purpose, job.train_bank, cfg.pool.kind, cfg.pool.size))
-            pool_round = round_index
-            timings[f"{stage}/pool_build_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        state, metrics, carry = step_fn(params, state, carry)
-        if update == start + 1:
-            jax.block_until_ready(state.params)
-            timings[f"{stage}/first_update_s"] = time.perf_counter() - t0  # compilation included
-        logged = update % cfg.run.log_every == 0 or update == total
-        if logged or update % cfg.eval.every == 0:
-            metrics = {**metrics, **timings}
-            timings = {}
-            jax.block_until_ready(state.params)
-            now = time.perf_counter()
-            metrics[f"{stage}/sps"] = steps_per_update * (cfg.run.log_every if logged else 1) / (now - tick)
-            tick = now
-            if update % cfg.eval.every == 0 or update == total:
-                metrics.update(validate(job, state.variables, state.loc_variables, update))
-            plain = job.log(stage, update, metrics)
-            job.check_finite(stage, update, plain)
-            bar.set_postfix(short_postfix(plain, shown + (f"{stage}/sps", "eval/success")))
-        out_of_time = job.out_of_time()
-        if update % cfg.run.checkpoint_every == 0 or update == total or out_of_time:
-            if not bool(all_finite(state.params)):
-                raise TrainingDiverged(f"{stage} update {update}: parameters became non-finite; training stopped and "
-                                       f"the last good checkpoint in {job.checkpoints.directory} is kept")
-            job.save(stage, update, state if carry is None else (state, carry), completed=update == total,
-                     policy={"variables": state.variables, "loc_variables": state.loc_variables})
-        bar.update(1)
-        if out_of_time and update < total:
-            raise Preempted()
-    bar.close()
+            state, metrics, carry = step_fn(params, state, carry)
+            if update == start + 1:
+                jax.block_until_ready(state.params)
+                meter.timings[f"{stage}/first_update_s"] = time.perf_counter() - t0  # compilation included
+            if update % cfg.run.log_every == 0 or update == total or update % cfg.eval.every == 0:
+                plain = job.log(stage, update, meter.complete(job, update, total, state, metrics))
+                job.check_finite(stage, update, plain)
+                bar.set_postfix(short_postfix(plain, shown + (f"{stage}/sps", "eval/success")))
+            out_of_time = job.out_of_time()
+            if update % cfg.run.checkpoint_every == 0 or update == total or out_of_time:
+                save_policy_state(job, stage, update, total, state, carry)
+            bar.update(1)
+            if out_of_time and update < total:
+                raise Preempted()
+    finally:
+        pools.close()
+        bar.close()
     return state.variables, state.loc_variables
+
+
+class Meter:
+    """Adds to a logged update's metrics the throughput since the last log, the host-side timings
+    gathered since then, and (on eval updates) val SR/SPL."""
+
+    def __init__(self, stage: str, cfg: Config):
+        self.stage, self.cfg, self.tick, self.timings = stage, cfg, time.perf_counter(), {}
+        self.steps_per_update = (cfg.bc.num_envs * cfg.bc.clip_len if stage == "bc"
+                                 else cfg.ppo.num_envs * cfg.ppo.rollout_len)
+
+    def complete(self, job: Job, update: int, total: int, state: TrainState, metrics: dict) -> dict:
+        logged = update % self.cfg.run.log_every == 0 or update == total
+        metrics, self.timings = {**metrics, **self.timings}, {}
+        jax.block_until_ready(state.params)
+        now = time.perf_counter()
+        metrics[f"{self.stage}/sps"] = self.steps_per_update * (self.cfg.run.log_every if logged else 1) / (now - self.tick)
+        self.tick = now
+        if update % self.cfg.eval.every == 0 or update == total:
+            metrics.update(validate(job, state.variables, state.loc_variables, update))
+        return metrics
+
+
+def save_policy_state(job: Job, stage: str, update: int, total: int, state: TrainState, carry) -> None:
+    """Checkpoints a BC/PPO state (with PPO's env carry), refusing to save non-finite parameters."""
+    if not bool(all_finite(state.params)):
+        raise TrainingDiverged(f"{stage} update {update}: parameters became non-finite; training stopped and "
+                               f"the last good checkpoint in {job.checkpoints.directory} is kept")
+    job.save(stage, update, state if carry is None else (state, carry), completed=update == total,
+             policy={"variables": state.variables, "loc_variables": state.loc_variables})
 
 
 def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: bool = True,
