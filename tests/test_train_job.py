@@ -10,7 +10,7 @@ import pytest
 from memonav_jax.train import job as job_lib
 from memonav_jax.train.__main__ import main as train_main
 from memonav_jax.train.checkpoint import Checkpointer, CheckpointError
-from tests.helpers import assert_finite_tree, assert_trees_equal, tiny_config
+from tests.helpers import TINY, assert_finite_tree, assert_trees_equal, tiny_config
 
 STAGES = "run.stages=[bc,ppo]"
 
@@ -93,6 +93,16 @@ def test_a_fresh_run_never_overwrites_an_existing_run(uninterrupted):
         job_lib.Job(tiny_config(STAGES), run_dir, tensorboard=False)
 
 
+def test_cli_stops_at_its_time_limit_and_resumes_with_the_runs_own_config(tmp_path, capsys):
+    tiny = [f"--run-dir={tmp_path}", "--no-tensorboard", "--config", "configs/quick.yaml", *TINY, "run.stages=[bc]"]
+    assert train_main(tiny + ["run.time_limit_s=1e-6"]) == 0
+    assert "stopped at run.time_limit_s" in capsys.readouterr().out
+    assert train_main([f"--run-dir={tmp_path}", "--no-tensorboard", "--resume", "run.time_limit_s=0"]) == 0
+    assert "done:" in capsys.readouterr().out
+    meta = Checkpointer(tmp_path / "checkpoints").read_meta()
+    assert meta["completed"] and meta["stage"] == "bc"
+
+
 def test_resume_without_checkpoint_is_a_clear_cli_error(tmp_path, capsys):
     code = train_main(["--config", "configs/quick.yaml", "--run-dir", str(tmp_path), "--resume", "--no-tensorboard"])
     assert code == 2
@@ -146,11 +156,11 @@ def test_pool_rounds_prefetch_the_next_round_and_return_each_round_as_built():
         built.append(round_index)
         return {"round": jax.numpy.asarray(round_index)}
 
-    pools = job_lib.PoolRounds(build, last_round=2)
+    pools = job_lib.PoolRounds(build, last_round=2, ready={0: {"round": jax.numpy.asarray(0)}})
     try:
-        assert int(pools.get(0)["round"]) == 0
+        assert int(pools.get(0)["round"]) == 0  # given ready, not built
         assert int(pools.get(1)["round"]) == 1  # was built in the background after round 0
         assert int(pools.get(2)["round"]) == 2
     finally:
         pools.close()
-    assert built == [0, 1, 2]  # each round once, none past the last
+    assert built == [1, 2]  # each missing round once, none past the last

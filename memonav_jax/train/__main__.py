@@ -5,12 +5,15 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 EPILOG = """overrides: dotted config keys, e.g.  ppo.lr=3e-4  ppo.num_envs=64  agent.variant=vgm
 examples:
   python -m memonav_jax.train                                   # default MemoNav, default scenes
   python -m memonav_jax.train --config configs/quick.yaml --run-dir runs/quick
-  python -m memonav_jax.train --run-dir runs/quick --resume     # continue a run"""
+  python -m memonav_jax.train --run-dir runs/quick --resume     # continue a run with its own config
+  python -m memonav_jax.train --run-dir runs/quick --resume bc.updates=500   # ... and a longer BC stage
+  python -m memonav_jax.train run.time_limit_s=3000             # checkpoint and stop after 50 min"""
 
 
 def parse_args(argv):
@@ -18,7 +21,8 @@ def parse_args(argv):
         prog="python -m memonav_jax.train", description="Train a MemoNav / VGM / CNN-LSTM agent "
         "(stages: F_loc pretraining, behaviour cloning, PPO) on procedural MJX scenes.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", help="YAML config file (default: built-in MemoNav defaults)")
+    parser.add_argument("--config", help="YAML config file (default: built-in MemoNav defaults; with --resume, "
+                        "the run's own DIR/config.yaml)")
     parser.add_argument("--run-dir", help="output directory (default: runs/<variant>-<time>)")
     parser.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --run-dir")
     parser.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard event files")
@@ -32,6 +36,8 @@ def main(argv=None) -> int:
     from memonav_jax.config import load_config
     from memonav_jax.train.checkpoint import CheckpointError
 
+    if args.resume and args.config is None and args.run_dir and (Path(args.run_dir) / "config.yaml").is_file():
+        args.config = str(Path(args.run_dir) / "config.yaml")  # a resumed run keeps its own config
     try:
         cfg = load_config(args.config, args.overrides)
     except ConfigError as exc:
@@ -56,7 +62,7 @@ def main(argv=None) -> int:
         return 3
     if result is None:
         print(f"stopped at run.time_limit_s={cfg.run.time_limit_s:g} with a checkpoint; continue with: "
-              f"python -m memonav_jax.train --config {run_dir}/config.yaml --run-dir {run_dir} --resume")
+              f"python -m memonav_jax.train --run-dir {run_dir} --resume run.time_limit_s=0")
         return 0
     print(f"done: {run_dir}")
     return 0

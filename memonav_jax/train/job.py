@@ -188,15 +188,18 @@ class PoolRounds:
     background thread, so the host's episode sampling and the pool's goal panoramas overlap the
     device's updates.  `build(r)` must be deterministic in r (pools are seeded by round)."""
 
-    def __init__(self, build, last_round: int):
-        self._build, self._last = build, last_round
+    def __init__(self, build, last_round: int, ready: dict | None = None):
+        self._build, self._last, self._ready = build, last_round, dict(ready or {})
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pool")
         self._pending = {}
 
     def get(self, round_index: int):
         """The env params of pool `round_index`, waiting for its build if needed."""
-        future = self._pending.pop(round_index, None) or self._executor.submit(self._build, round_index)
-        params = jax.block_until_ready(future.result())
+        if round_index in self._ready:
+            params = self._ready.pop(round_index)
+        else:
+            future = self._pending.pop(round_index, None) or self._executor.submit(self._build, round_index)
+            params = jax.block_until_ready(future.result())
         if round_index < self._last:
             self._pending[round_index + 1] = self._executor.submit(self._build, round_index + 1)
         return params
@@ -287,15 +290,17 @@ def run_ppo(job: Job, variables, loc_variables):
         return s, m, c
 
     return policy_loop(job, "ppo", pcfg.updates, start, state, step_fn, carry,
-                       ("train/success", "train/spl", "train/policy"))
+                       ("train/success", "train/spl", "train/policy"), ready_pools={0: params0})
 
 
-def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState, step_fn, carry, shown):
-    """The host loop shared by BC and PPO: pool refresh, update, log, validate, checkpoint."""
+def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState, step_fn, carry, shown,
+                ready_pools: dict | None = None):
+    """The host loop shared by BC and PPO: pool refresh, update, log, validate, checkpoint.
+    `ready_pools` maps rounds to env params already built (the same as `job.params_for` gives)."""
     cfg = job.cfg
     purpose = {"bc": 2, "ppo": 3}[stage]
     pools = PoolRounds(lambda r: job.params_for(r, purpose, job.train_bank, cfg.pool.kind, cfg.pool.size),
-                       last_round=(total - 1) // cfg.pool.refresh_every)
+                       last_round=(total - 1) // cfg.pool.refresh_every, ready=ready_pools)
     bar = progress_bar(stage, total, start)
     params, pool_round, meter = None, None, Meter(stage, cfg)
     try:
