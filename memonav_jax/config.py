@@ -115,13 +115,15 @@ class PPOConfig:
 class EvalConfig:
     """Periodic validation during training."""
 
-    every: int = 100
+    every: int = 100  # updates between validations, and at each stage's end; 0 = never
     episodes: int = 128
     kind: str = "1goal_hard"
     greedy: bool = False
 
     def __post_init__(self):
-        _positive("eval", self, "every", "episodes")
+        _positive("eval", self, "episodes")
+        if self.every < 0:
+            raise ValueError(f"eval.every must be >= 0 (0 = no validation during training), got {self.every}")
 
 
 @dataclasses.dataclass(frozen=True)

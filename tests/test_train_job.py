@@ -36,6 +36,15 @@ def test_job_writes_metrics_checkpoints_and_config(uninterrupted):
     assert Checkpointer(run_dir / "checkpoints").latest_step() == 4
 
 
+def test_each_stage_validates_at_its_end_unless_eval_every_is_zero(uninterrupted, tmp_path):
+    run_dir, _, _ = uninterrupted
+    lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines if "eval/success" in x] == [2, 4]  # the last BC and PPO updates
+    job_lib.run(tiny_config("run.stages=[bc]", "eval.every=0"), tmp_path, tensorboard=False)
+    lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert lines and not any("eval/success" in x for x in lines)
+
+
 def test_resume_gives_identical_parameters(uninterrupted, tmp_path):
     _, variables, _ = uninterrupted
     cfg = tiny_config(STAGES)
@@ -131,6 +140,10 @@ def test_bad_override_is_refused_before_compiling(tmp_path, capsys):
     assert train_main(["--run-dir", str(tmp_path), "ppo.lrr=1"]) == 2
     assert "did you mean 'ppo.lr'" in capsys.readouterr().err
     assert train_main(["--run-dir", str(tmp_path), "ppo.num_envs=-3"]) == 2
+    for bad, says in (("eval.every=-1", "eval.every must be >= 0"), ("run.time_limit_s=-5", "run.time_limit_s must be >= 0")):
+        capsys.readouterr()
+        assert train_main(["--run-dir", str(tmp_path), bad]) == 2
+        assert says in capsys.readouterr().err
 
 
 def test_nan_stops_training_and_keeps_the_last_good_checkpoint(tmp_path):

@@ -7,13 +7,15 @@
 # The defaults make 10.0 M env-steps: BC 330 updates × 256 clips × 100 steps (8.45 M) + PPO 24
 # updates × 1024 envs × 64 steps (1.57 M).  EXTRA="..." appends overrides; give `resume` the same
 # EXTRA, except that the lengths of the current and later stages (bc.updates, ppo.updates) may change.
+# The job checkpoints and stops by itself 40 s before T_TRAIN (run.time_limit_s), so a call loses no
+# updates; in-loop validation is off (eval.every=0): EVAL=1 evaluates the final checkpoint instead.
 set -u
 phase=${1:?start or resume}
 OUT=${OUT:-/tmp/gpu_out}; RUN=${RUN:-/tmp/run10m}; T_TRAIN=${T_TRAIN:-560}; T_EVAL=${T_EVAL:-80}
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache PYTHONUNBUFFERED=1
 mkdir -p "$OUT"
-OVR="agent.compute_dtype=bfloat16 pretrain.steps=250 bc.updates=330 ppo.updates=24 ppo.minibatches=4 eval.every=100000
-     run.log_every=5 run.checkpoint_every=15 ${EXTRA:-}"
+OVR="agent.compute_dtype=bfloat16 pretrain.steps=250 bc.updates=330 ppo.updates=24 ppo.minibatches=4 eval.every=0
+     run.log_every=5 run.checkpoint_every=15 run.time_limit_s=$((T_TRAIN > 60 ? T_TRAIN - 40 : 20)) ${EXTRA:-}"
 log() { echo "[$(date +%H:%M:%S)] $*" | tee -a "$OUT/timings_$phase.txt"; }
 flag=""
 if [ "$phase" = resume ]; then

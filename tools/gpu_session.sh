@@ -21,11 +21,11 @@ if [ "$small" = 1 ]; then
 else
   ENV_ARGS="--batch 4096 --steps 20"
   TRAIN_CFG="configs/memonav.yaml"; TRAIN_ARGS="--updates 3 agent.compute_dtype=bfloat16"
-  RUN_OVR="agent.compute_dtype=bfloat16 pretrain.steps=300 bc.updates=120 ppo.updates=40 eval.every=100000 run.log_every=5 run.checkpoint_every=20"
+  RUN_OVR="agent.compute_dtype=bfloat16 pretrain.steps=300 bc.updates=120 ppo.updates=40 eval.every=0 run.log_every=5 run.checkpoint_every=20"
   EVAL_OVR=""; T_ENV=${T_ENV:-100}; T_PARTS=${T_PARTS:-0}; T_BENCH=${T_BENCH:-300}; T_RUN=${T_RUN:-0}
   T_PIECES=${T_PIECES:-120}; PIECES_ARGS="--config configs/memonav.yaml agent.compute_dtype=bfloat16"
   T_EVAL=${T_EVAL:-55}; PARTS_ARGS="--config configs/memonav.yaml --stages bc agent.compute_dtype=bfloat16"
-  T_BC=${T_BC:-0}; BC_OVR="agent.compute_dtype=bfloat16 bc.updates=40 run.log_every=5 eval.every=100000 run.time_limit_s=$((T_BC > 30 ? T_BC - 25 : 5))"
+  T_BC=${T_BC:-0}; BC_OVR="agent.compute_dtype=bfloat16 bc.updates=40 run.log_every=5 eval.every=0 run.time_limit_s=$((T_BC > 30 ? T_BC - 25 : 5))"
 fi
 step() { local limit=$1; shift; [ "$limit" = 0 ] && { log "$1 skipped"; return; }; log "$1"; shift
           timeout "$limit" "$@"; log "rc=$?"; }

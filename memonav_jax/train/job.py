@@ -316,7 +316,7 @@ def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState,
             if update == start + 1:
                 jax.block_until_ready(state.params)
                 meter.timings[f"{stage}/first_update_s"] = time.perf_counter() - t0  # compilation included
-            if update % cfg.run.log_every == 0 or update == total or update % cfg.eval.every == 0:
+            if update % cfg.run.log_every == 0 or update == total or validates(cfg, update, total):
                 plain = job.log(stage, update, meter.complete(job, update, total, state, metrics))
                 job.check_finite(stage, update, plain)
                 bar.set_postfix(short_postfix(plain, shown + (f"{stage}/sps", "eval/success")))
@@ -348,9 +348,15 @@ class Meter:
         now = time.perf_counter()
         metrics[f"{self.stage}/sps"] = self.steps_per_update * (self.cfg.run.log_every if logged else 1) / (now - self.tick)
         self.tick = now
-        if update % self.cfg.eval.every == 0 or update == total:
+        if validates(self.cfg, update, total):
             metrics.update(validate(job, state.variables, state.loc_variables, update))
         return metrics
+
+
+def validates(cfg: Config, update: int, total: int) -> bool:
+    """True on the updates that run val episodes: every `eval.every` and the stage's last (none if 0)."""
+    every = cfg.eval.every
+    return every > 0 and (update % every == 0 or update == total)
 
 
 def save_policy_state(job: Job, stage: str, update: int, total: int, state: TrainState, carry) -> None:
