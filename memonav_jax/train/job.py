@@ -110,8 +110,8 @@ class Job:
                 raise CheckpointError(
                     f"the checkpoint was written with another config ({', '.join(sorted(changed))} differ); resume "
                     f"with the run's own config ({self.run_dir / 'config.yaml'}) or start a new run directory "
-                    "(a resumed run may change only the lengths of its current and later stages and run.log_every, "
-                    "run.checkpoint_every, eval.every)")
+                    "(a resumed run may change only the lengths of its current and later stages and "
+                    f"{', '.join(sorted(BOOKKEEPING_KEYS))})")
             length = stage_lengths(self.cfg)[meta["stage"]]
             if length < meta["stage_update"]:
                 raise CheckpointError(f"the checkpoint is at {meta['stage']} update {meta['stage_update']}, past the "
