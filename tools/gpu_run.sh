@@ -14,6 +14,9 @@ phase=${1:?start or resume}
 OUT=${OUT:-/tmp/gpu_out}; RUN=${RUN:-/tmp/run10m}; T_TRAIN=${T_TRAIN:-560}; T_EVAL=${T_EVAL:-80}
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache PYTHONUNBUFFERED=1
 mkdir -p "$OUT"
+# A cold machine loses /tmp/jaxcache: a carried .jaxcache/cache.tgz (the last call's $OUT/jaxcache.tgz)
+# brings the compiled executables back, so only the run's state has to be rebuilt.
+if [ ! -d /tmp/jaxcache ] && [ -f .jaxcache/cache.tgz ]; then tar -xzf .jaxcache/cache.tgz -C /tmp; fi
 OVR="agent.compute_dtype=bfloat16 pretrain.steps=250 bc.updates=330 ppo.updates=24 ppo.minibatches=4 eval.every=0
      run.log_every=5 run.checkpoint_every=15 run.time_limit_s=$((T_TRAIN > 60 ? T_TRAIN - 40 : 20)) ${EXTRA:-}"
 log() { echo "[$(date +%H:%M:%S)] $*" | tee -a "$OUT/timings_$phase.txt"; }
@@ -38,3 +41,5 @@ if [ "${EVAL:-0}" = 1 ]; then
 fi
 tail -c 12000 "$OUT/train_$phase.txt" | tr '\r' '\n' | grep -v '^\s*$' | tail -n 60 > "$OUT/tail_$phase.txt"
 rm -f "$OUT/train_$phase.txt"
+tar -czf /tmp/jaxcache.tgz -C /tmp jaxcache 2>/dev/null
+[ "$(stat -c %s /tmp/jaxcache.tgz 2>/dev/null || echo 99999999)" -lt 16000000 ] && cp /tmp/jaxcache.tgz "$OUT/"
