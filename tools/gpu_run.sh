@@ -3,7 +3,8 @@
 # calls: a warm device machine keeps /tmp between calls, so `resume` continues the same run from
 # its last checkpoint with the compilation cache of `start`.
 # Usage on the device:  OUT=/path bash tools/gpu_run.sh start|resume      (EVAL=1: evaluate after,
-# on the datasets EVAL_SETS names, default "val_1goal_hard val_4goal")
+# on the datasets EVAL_SETS names, default "val_1goal_hard val_4goal").  Each call also returns
+# $OUT/jaxcache.tgz; copied to .jaxcache/cache.tgz here and carried, it spares a cold machine the compiles.
 # The defaults make 10.0 M env-steps: BC 330 updates × 256 clips × 100 steps (8.45 M) + PPO 24
 # updates × 1024 envs × 64 steps (1.57 M).  EXTRA="..." appends overrides; give `resume` the same
 # EXTRA, except that the lengths of the current and later stages (bc.updates, ppo.updates) may change.
