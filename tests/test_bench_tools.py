@@ -26,6 +26,19 @@ def test_bench_train_reports_one_timed_run_and_its_progress(capsys):
     assert record["env_steps_per_s"] > 0 and record["seconds_per_update"] > 0
     assert record["num_envs"] * record["rollout_len"] / record["seconds_per_update"] == record["env_steps_per_s"]
     assert "compiled in" in out.err and "timed update 1/1" in out.err
+    steps_per_update = record["num_envs"] * record["rollout_len"]
+    # the cost analysis of the whole update sees each loop body once; the piece model sees every step
+    assert record["model_gflop_per_env_step"] * 1e9 > record["xla_cost_tflop_per_update"] * 1e12 / steps_per_update
+    assert record["model_tflop_per_s"] * 1e3 == record["model_gflop_per_env_step"] * record["env_steps_per_s"]
+    assert record["bf16_peak_share"] is None  # no bf16 peak is known for a CPU
+
+
+def test_ppo_flop_model_adds_the_rollout_and_each_epochs_replay():
+    gflop = dict(render=1.0, f_loc=10.0, f_vis_forward=100.0, f_vis_grad=1000.0,
+                 agent_forward=1e4, agent_grad=1e5)
+    rollout, replay = 1 + 10 + 100 + 1e4, 1 + 1000 + 1e5
+    assert bench_pieces.ppo_gflop_per_env_step(gflop, epochs=2, remat=False) == rollout + 2 * replay
+    assert bench_pieces.ppo_gflop_per_env_step(gflop, epochs=3, remat=True) == rollout + 3 * (replay + 100 + 1e4)
 
 
 def test_bench_train_refuses_bad_input_with_a_message(capsys):

@@ -98,6 +98,19 @@ def cost_per_item(fn, fn_args, items: int) -> dict:
             "mb_accessed_per_item": cost.get("bytes accessed", 0.0) / items / 1e6}
 
 
+def ppo_gflop_per_env_step(gflop: dict[str, float], epochs: int, remat: bool) -> float:
+    """Model GFLOP of one PPO env-step from the pieces' GFLOP per item (`cost_per_item`).
+
+    The rollout renders, runs F_loc, F_vis and the agent step; each epoch's replay re-renders and
+    runs F_vis and the agent step with gradients, and their forwards once more when rematerialised.
+    """
+    rollout = gflop["render"] + gflop["f_loc"] + gflop["f_vis_forward"] + gflop["agent_forward"]
+    replay = gflop["render"] + gflop["f_vis_grad"] + gflop["agent_grad"]
+    if remat:
+        replay += gflop["f_vis_forward"] + gflop["agent_forward"]
+    return rollout + epochs * replay
+
+
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import jax

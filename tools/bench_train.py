@@ -4,9 +4,14 @@
     python tools/bench_train.py --config configs/quick.yaml --updates 2      # CPU smoke run
 
 The global env count is `ppo.num_envs × devices` unless --num-envs is given (so per-device work
-stays fixed as devices are added).  The update is compiled and run once before timing.  The FLOP
-count comes from XLA's cost analysis of the compiled update; `bf16_peak_share` divides the
-achieved FLOP/s by the device's dense bf16 peak (H100/H200 SXM: 989 TFLOP/s).
+stays fixed as devices are added).  The update is compiled and run once before timing.
+
+FLOPs: XLA's cost analysis of the whole update counts each loop body once (the rollout scan, the
+epochs, the minibatches and the replay scan all run many times), so `xla_cost_tflop_per_update`
+is a lower bound by orders of magnitude.  `model_gflop_per_env_step` instead adds up the cost
+analysis of each piece of an env-step compiled alone (`bench_pieces.ppo_gflop_per_env_step`), and
+`bf16_peak_share` divides the FLOP/s that gives by the device's dense bf16 peak (H100/H200 SXM:
+989 TFLOP/s).
 """
 
 from __future__ import annotations
@@ -15,6 +20,8 @@ import argparse
 import json
 import sys
 import time
+
+import bench_pieces
 
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 
@@ -44,6 +51,14 @@ def progress(message: str, start: float) -> None:
 def peak_for(device) -> float | None:
     kind = getattr(device, "device_kind", "")
     return next((v for k, v in PEAK_BF16.items() if k in kind), None)
+
+
+def model_gflop_per_env_step(actor, cfg, env_params, variables, loc_variables, key, batch: int = 8) -> float:
+    """GFLOP of one PPO env-step at `cfg`'s sizes, from the pieces compiled alone on `batch` items."""
+    pieces = bench_pieces.pieces(actor, cfg, env_params, variables, loc_variables, key, batch, batch)
+    gflop = {name: bench_pieces.cost_per_item(fn, fn_args, items)["gflop_per_item"]
+             for name, (fn, fn_args, items) in pieces.items()}
+    return bench_pieces.ppo_gflop_per_env_step(gflop, cfg.ppo.epochs, cfg.ppo.remat)
 
 
 def main(argv=None) -> int:
@@ -95,14 +110,17 @@ def main(argv=None) -> int:
     seconds = (time.perf_counter() - t0) / args.updates
     steps = num_envs * cfg.ppo.rollout_len
     peak = peak_for(jax.devices()[0])
+    model_gflop = model_gflop_per_env_step(actor, cfg, params, variables, state.loc_variables, key)
+    progress(f"model FLOPs: {model_gflop:.2f} GFLOP per env-step", begin)
     record = {
         "device": jax.devices()[0].device_kind, "devices": mesh.size, "num_envs": num_envs,
         "rollout_len": cfg.ppo.rollout_len, "epochs": cfg.ppo.epochs, "minibatches": cfg.ppo.minibatches,
         "height": cfg.env.panorama.height, "width": cfg.env.panorama.width, "capacity": cfg.agent.capacity,
         "variant": cfg.agent.variant, "compute_dtype": cfg.agent.compute_dtype,
         "seconds_per_update": seconds, "env_steps_per_s": steps / seconds, "compile_s": compile_s,
-        "tflop_per_update": flops / 1e12,
-        "bf16_peak_share": (flops / seconds / (peak * mesh.size)) if (peak and flops) else None,
+        "xla_cost_tflop_per_update": flops / 1e12, "model_gflop_per_env_step": model_gflop,
+        "model_tflop_per_s": model_gflop * steps / seconds / 1e3,
+        "bf16_peak_share": (model_gflop * 1e9 * steps / seconds / (peak * mesh.size)) if peak else None,
     }
     print(json.dumps(record))
     return 0

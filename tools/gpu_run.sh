@@ -5,8 +5,9 @@
 # Usage on the device:  OUT=/path bash tools/gpu_run.sh start|resume      (EVAL=1: evaluate after,
 # on the datasets EVAL_SETS names, default "val_1goal_hard val_4goal").  Each call also returns
 # $OUT/jaxcache.tgz; copied to .jaxcache/cache.tgz here and carried, it spares a cold machine the compiles.
-# The defaults make 10.0 M env-steps: BC 330 updates × 256 clips × 100 steps (8.45 M) + PPO 24
-# updates × 1024 envs × 64 steps (1.57 M).  EXTRA="..." appends overrides; give `resume` the same
+# The defaults make 10.06 M env-steps: BC 380 updates × 256 clips × 100 steps (9.73 M) + PPO 5
+# updates × 1024 envs × 64 steps (0.33 M); on an H100 BC runs at 12.6 k env-steps/s and PPO at 4.5 k
+# (plus 167 s to compile its update), so BC carries most of the budget.  EXTRA="..." appends overrides; give `resume` the same
 # EXTRA, except that the lengths of the current and later stages (bc.updates, ppo.updates) may change.
 # The job checkpoints and stops by itself 40 s before T_TRAIN (run.time_limit_s), so a call loses no
 # updates; in-loop validation is off (eval.every=0): EVAL=1 evaluates the final checkpoint instead.
@@ -18,7 +19,7 @@ mkdir -p "$OUT"
 # A cold machine loses /tmp/jaxcache: a carried .jaxcache/cache.tgz (the last call's $OUT/jaxcache.tgz)
 # brings the compiled executables back, so only the run's state has to be rebuilt.
 if [ ! -d /tmp/jaxcache ] && [ -f .jaxcache/cache.tgz ]; then tar -xzf .jaxcache/cache.tgz -C /tmp; fi
-OVR="agent.compute_dtype=bfloat16 pretrain.steps=250 bc.updates=330 ppo.updates=24 ppo.minibatches=4 eval.every=0
+OVR="agent.compute_dtype=bfloat16 pretrain.steps=250 bc.updates=380 ppo.updates=5 ppo.minibatches=4 eval.every=0
      run.log_every=5 run.checkpoint_every=15 run.time_limit_s=$((T_TRAIN > 60 ? T_TRAIN - 40 : 20)) ${EXTRA:-}"
 log() { echo "[$(date +%H:%M:%S)] $*" | tee -a "$OUT/timings_$phase.txt"; }
 flag=""
