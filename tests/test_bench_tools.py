@@ -49,7 +49,9 @@ def test_bench_train_refuses_bad_input_with_a_message(capsys):
 def test_bench_pieces_times_every_piece(capsys):
     args = ["--config", "configs/quick.yaml", "--panoramas", "8", "--envs", "4", "--repeats", "1", "--scenes", "1"]
     assert bench_pieces.main(args + TINY) == 0
-    lines = json_lines(capsys.readouterr().out)
+    out = capsys.readouterr()
+    assert "pool of 16 episodes ready" in out.err and "agent_grad: 4 items" in out.err
+    lines = json_lines(out.out)
     assert [x["piece"] for x in lines] == PIECES
     assert [x["items"] for x in lines] == [8, 8, 8, 8, 4, 4]
     for x in lines:

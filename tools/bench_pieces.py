@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 
 def parse_args(argv):
@@ -38,6 +39,11 @@ def parse_args(argv):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     return args
+
+
+def progress(message: str, start: float, tool: str = "bench_pieces") -> None:
+    """One line on stderr, so a run stopped by a time limit still shows how far it got."""
+    print(f"[{tool} {time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
 
 
 def agent_inputs(cfg, key, batch: int):
@@ -126,14 +132,18 @@ def main(argv=None) -> int:
     except configlib.ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    begin = time.perf_counter()
     env = world.make_env(cfg)
     actor = Actor(env, cfg.agent)
     key = jax.random.PRNGKey(0)
     env_params = world.episode_params(env, world.scene_bank(cfg, "train"), cfg.pool.kind, cfg.pool.size, 0)
+    progress(f"scenes and a pool of {cfg.pool.size} episodes ready", begin)
     variables = job_lib.fresh_policy(cfg, key)
     loc_variables = job_lib.fresh_loc(actor, cfg, key)
+    progress("variables ready; building the pieces", begin)
     for name, (fn, fn_args, items) in pieces(actor, cfg, env_params, variables, loc_variables, key,
                                              args.panoramas, args.envs).items():
+        progress(f"{name}: {items} items", begin)
         if args.cost:
             print(json.dumps({"piece": name, "device": jax.devices()[0].device_kind, "items": items,
                               **cost_per_item(fn, fn_args, items)}), flush=True)

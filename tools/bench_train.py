@@ -44,8 +44,7 @@ def parse_args(argv):
 
 
 def progress(message: str, start: float) -> None:
-    """One line on stderr, so a run stopped by a time limit still shows how far it got."""
-    print(f"[bench_train {time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
+    bench_pieces.progress(message, start, "bench_train")
 
 
 def peak_for(device) -> float | None:
