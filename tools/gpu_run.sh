@@ -30,7 +30,8 @@ fi
 log "train $phase"
 timeout "$T_TRAIN" python3 -m memonav_jax.train --config configs/memonav.yaml --run-dir "$RUN" --no-tensorboard \
     $flag $OVR > "$OUT/train_$phase.txt" 2>&1
-log "train rc=$?"
+train_rc=$?
+log "train rc=$train_rc"
 cp "$RUN/metrics.jsonl" "$RUN/config.yaml" "$OUT/" 2>/dev/null
 if [ "${EVAL:-0}" = 1 ]; then
   for set in ${EVAL_SETS:-val_1goal_hard val_4goal}; do
@@ -45,3 +46,4 @@ tail -c 12000 "$OUT/train_$phase.txt" | tr '\r' '\n' | grep -v '^\s*$' | tail -n
 rm -f "$OUT/train_$phase.txt"
 tar -czf /tmp/jaxcache.tgz -C /tmp jaxcache 2>/dev/null
 [ "$(stat -c %s /tmp/jaxcache.tgz 2>/dev/null || echo 99999999)" -lt 16000000 ] && cp /tmp/jaxcache.tgz "$OUT/"
+exit "$train_rc"  # the job's status, not that of the optional copy above
