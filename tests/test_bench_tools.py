@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 
 import bench_pieces  # noqa: E402
@@ -24,12 +26,13 @@ def test_bench_train_reports_one_timed_run_and_its_progress(capsys):
     out = capsys.readouterr()
     (record,) = json_lines(out.out)
     assert record["env_steps_per_s"] > 0 and record["seconds_per_update"] > 0
-    assert record["num_envs"] * record["rollout_len"] / record["seconds_per_update"] == record["env_steps_per_s"]
-    assert "compiled in" in out.err and "timed update 1/1" in out.err
     steps_per_update = record["num_envs"] * record["rollout_len"]
+    assert steps_per_update / record["seconds_per_update"] == pytest.approx(record["env_steps_per_s"], rel=1e-12)
+    assert "compiled in" in out.err and "timed update 1/1" in out.err
     # the cost analysis of the whole update sees each loop body once; the piece model sees every step
     assert record["model_gflop_per_env_step"] * 1e9 > record["xla_cost_tflop_per_update"] * 1e12 / steps_per_update
-    assert record["model_tflop_per_s"] * 1e3 == record["model_gflop_per_env_step"] * record["env_steps_per_s"]
+    model_gflop_per_s = record["model_gflop_per_env_step"] * record["env_steps_per_s"]
+    assert record["model_tflop_per_s"] * 1e3 == pytest.approx(model_gflop_per_s, rel=1e-12)
     assert record["bf16_peak_share"] is None  # no bf16 peak is known for a CPU
 
 
