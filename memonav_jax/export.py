@@ -103,8 +103,8 @@ def main(argv=None) -> int:
     parser.add_argument("--step", type=int, help="checkpoint step (default: latest with a policy)")
     parser.add_argument("--out", required=True, help="export directory to write")
     args = parser.parse_args(argv)
-    from memonav_jax.train.checkpoint import CheckpointError
-    from memonav_jax.train.restore import load_policy
+    from memonav_jax.acting.restore import load_policy
+    from memonav_jax.checkpoint import CheckpointError
 
     try:
         cfg, actor, variables, loc_variables = load_policy(args.checkpoint, args.step)

@@ -34,8 +34,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from memonav_jax.env import mjx_model, motion, render, simple_scenes
-from memonav_jax.env.scene import GRID_CELL, scene_at, stack_scenes
+from memonav_jax.env import mjx_model, motion, render
+from memonav_jax.env.scenes import simple
+from memonav_jax.env.scenes.scene import GRID_CELL, scene_at, stack_scenes
 
 MUJOCO_DEFAULT_PHYSICS = mjx_model.PhysicsOptions(timestep=0.002, iterations=100, ls_iterations=50, margin=0.0)
 
@@ -74,7 +75,7 @@ def obstacle_room(num_boxes: int, seed: int):
     obstacles = [(0.5 + spacing * (c % grid + 0.5), 0.5 + spacing * (c // grid + 0.5),
                   rng.uniform(0.08, 0.3) * spacing, rng.uniform(0.08, 0.3) * spacing,
                   rng.choice([0.45, 0.8, 1.5, 2.6]), rng.uniform(-np.pi, np.pi)) for c in cells]
-    return simple_scenes.box_room((10.0, 10.0), obstacles, num_boxes=num_boxes, scene_id=seed)
+    return simple.box_room((10.0, 10.0), obstacles, num_boxes=num_boxes, scene_id=seed)
 
 
 def make_scenes(count: int, num_boxes: int):

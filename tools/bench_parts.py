@@ -105,10 +105,11 @@ def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import jax
 
-    from memonav_jax import configlib
+    from memonav_jax import configlib, world
+    from memonav_jax.acting.actor import Actor
     from memonav_jax.config import load_config
-    from memonav_jax.train import job as job_lib, ppo, world
-    from memonav_jax.train.rollout import Actor
+    from memonav_jax.train import job as job_lib
+    from memonav_jax.train import ppo
     from memonav_jax.train.state import new_train_state
 
     try:

@@ -120,12 +120,12 @@ def ppo_gflop_per_env_step(gflop: dict[str, float], epochs: int, remat: bool) ->
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import jax
-
-    from memonav_jax import configlib
-    from memonav_jax.config import load_config
-    from memonav_jax.train import job as job_lib, world
-    from memonav_jax.train.rollout import Actor
     from bench_parts import timed
+
+    from memonav_jax import configlib, world
+    from memonav_jax.acting.actor import Actor
+    from memonav_jax.config import load_config
+    from memonav_jax.train import job as job_lib
 
     try:
         cfg = load_config(args.config, args.overrides + [f"scenes.train_count={args.scenes}"])

@@ -18,7 +18,7 @@ import os
 import sys
 
 from memonav_jax.env import episodes, scenes
-from memonav_jax.env.scene import DEFAULT_NUM_BOXES
+from memonav_jax.env.scenes.scene import DEFAULT_NUM_BOXES
 
 COMMITTED_KINDS = ("1goal_hard", "2goal", "3goal", "4goal")
 COMMITTED_SPLITS = ("test", "val")

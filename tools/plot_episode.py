@@ -34,8 +34,8 @@ from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from memonav_jax.env.episodes import KINDS  # noqa: E402
-from memonav_jax.env.occupancy import AGENT_HEIGHT  # noqa: E402
-from memonav_jax.env.scene import FIRST_OBJECT_SLOT, GRID_CELL, GRID_SIZE, Scene, scene_at  # noqa: E402
+from memonav_jax.env.scenes.occupancy import AGENT_HEIGHT  # noqa: E402
+from memonav_jax.env.scenes.scene import FIRST_OBJECT_SLOT, GRID_CELL, GRID_SIZE, Scene, scene_at  # noqa: E402
 
 GIF_FRAME_MS = 150
 
@@ -94,7 +94,7 @@ def forgetting_overrides(fraction: float | None) -> list[str]:
 
 def episode_source(args, cfg, env):
     """(env params, one name per pool episode) of --episodes or of a sampled --pool-kind pool."""
-    from memonav_jax.train import world
+    from memonav_jax import world
 
     if args.episodes is not None:
         episodes, params = world.dataset_params(env, args.episodes, cfg.scenes.num_boxes)
@@ -275,7 +275,7 @@ def write_mp4(frames: list[np.ndarray], path: Path, written: list) -> None:
 
 def write_episode(args, env, source: "EpisodeSource", traj, i: int, name: str, out: Path) -> list[Path]:
     """Every requested picture of env i; returns the files written."""
-    from memonav_jax.trajectory import views_at
+    from memonav_jax.evaluate.trajectory import views_at
 
     episode, length = int(traj.episode_ids[i]), traj.episode_length(i)
     scene = scene_at(source.host_bank, int(traj.scene_index[i]))
@@ -312,8 +312,8 @@ def run(args) -> list[Path]:
     """Loads the policy, records the chosen episodes and draws them; returns the files written."""
     import jax
 
-    from memonav_jax.train.restore import load_policy
-    from memonav_jax.trajectory import record_episodes
+    from memonav_jax.acting.restore import load_policy
+    from memonav_jax.evaluate.trajectory import record_episodes
 
     overrides = list(args.override) + forgetting_overrides(args.forget)
     cfg, actor, variables, loc_variables = load_policy(args.checkpoint, args.step, overrides)
@@ -333,8 +333,8 @@ def run(args) -> list[Path]:
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     from memonav_jax import configlib
+    from memonav_jax.checkpoint import CheckpointError
     from memonav_jax.env.episodes import EpisodeError
-    from memonav_jax.train.checkpoint import CheckpointError
 
     if args.episodes is not None and not os.path.isfile(args.episodes):
         print(f"error: episode file {args.episodes} does not exist", file=sys.stderr)

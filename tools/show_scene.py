@@ -22,8 +22,8 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from memonav_jax.env import scenes  # noqa: E402
-from memonav_jax.env.occupancy import AGENT_HEIGHT  # noqa: E402
-from memonav_jax.env.scene import FIRST_OBJECT_SLOT, GRID_CELL, GRID_SIZE, Scene  # noqa: E402
+from memonav_jax.env.scenes.occupancy import AGENT_HEIGHT  # noqa: E402
+from memonav_jax.env.scenes.scene import FIRST_OBJECT_SLOT, GRID_CELL, GRID_SIZE, Scene  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:

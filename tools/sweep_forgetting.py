@@ -85,9 +85,9 @@ def sweep(args) -> dict:
     """{dataset name: {"file", "num_goals", "by_fraction": [{"p", "summary"}, ...]}} over args.fractions."""
     import jax
 
-    from memonav_jax.evaluation import evaluate_pool
-    from memonav_jax.train import world
-    from memonav_jax.train.restore import load_policy
+    from memonav_jax import world
+    from memonav_jax.acting.restore import load_policy
+    from memonav_jax.evaluate.batch import evaluate_pool
 
     datasets: dict = {}
     params_of: dict = {}
@@ -181,8 +181,8 @@ def write_outputs(args, datasets: dict) -> list[Path]:
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     from memonav_jax import configlib
+    from memonav_jax.checkpoint import CheckpointError
     from memonav_jax.env.episodes import EpisodeError
-    from memonav_jax.train.checkpoint import CheckpointError
 
     missing = [path for path in args.episodes if not os.path.isfile(path)]
     if missing:

@@ -56,8 +56,7 @@ from memonav_jax.agent import memory as graph_memory
 from memonav_jax.agent.agent_config import AgentConfig
 from memonav_jax.agent.decoders import AttentionDecoder, Projection
 from memonav_jax.agent.encoders import VisualEncoder
-from memonav_jax.agent.graph import (GATv2, GCN, sinusoidal_time_encoding, split_global_node,
-                                     with_global_node)
+from memonav_jax.agent.graph import GCN, GATv2, sinusoidal_time_encoding, split_global_node, with_global_node
 from memonav_jax.agent.memory import GraphMemory
 
 NO_ACTION = -1  # prev_action before the first action of an episode (embedding row 0)

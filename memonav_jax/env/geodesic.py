@@ -29,7 +29,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from memonav_jax.env.scene import GRID_CELL
+from memonav_jax.env.scenes.scene import GRID_CELL
 
 STOP, FORWARD, LEFT, RIGHT = 0, 1, 2, 3
 SQRT2 = math.sqrt(2.0)

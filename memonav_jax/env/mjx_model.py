@@ -22,8 +22,8 @@ import mujoco
 import numpy as np
 
 from memonav_jax.env.mjx_import import mjx
-from memonav_jax.env.occupancy import AGENT_HEIGHT, AGENT_RADIUS
-from memonav_jax.env.scene import CEILING_SLOT, FLOOR_SLOT, PARKED_HALF, PARKED_Z, Scene
+from memonav_jax.env.scenes.occupancy import AGENT_HEIGHT, AGENT_RADIUS
+from memonav_jax.env.scenes.scene import CEILING_SLOT, FLOOR_SLOT, PARKED_HALF, PARKED_Z, Scene
 
 AGENT_BODY = "agent"
 AGENT_GEOM = "agent_capsule"

@@ -51,8 +51,8 @@ import numpy as np
 
 from memonav_jax.env import mjx_model
 from memonav_jax.env.mjx_import import mjx
-from memonav_jax.env.occupancy import AGENT_HEIGHT, AGENT_RADIUS
-from memonav_jax.env.scene import FIRST_OBJECT_SLOT, PARKED_Z, Scene
+from memonav_jax.env.scenes.occupancy import AGENT_HEIGHT, AGENT_RADIUS
+from memonav_jax.env.scenes.scene import FIRST_OBJECT_SLOT, PARKED_Z, Scene
 
 STOP, FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 NUM_ACTIONS = 4

@@ -28,7 +28,7 @@ from memonav_jax.env import geodesic, motion, render
 from memonav_jax.env.episodes import EpisodePool
 from memonav_jax.env.mjx_import import mjx
 from memonav_jax.env.mjx_model import put_template, scene_model
-from memonav_jax.env.scene import Scene, scene_at
+from memonav_jax.env.scenes.scene import Scene, scene_at
 
 STOP, FORWARD, LEFT, RIGHT = 0, 1, 2, 3
 NUM_ACTIONS = 4

@@ -34,7 +34,7 @@ import numpy as np
 from jax import lax
 
 from memonav_jax.env.mjx_import import mjx
-from memonav_jax.env.scene import Scene
+from memonav_jax.env.scenes.scene import Scene
 
 BACKENDS = ("fast", "mjx")
 FAST_VARIANTS = ("auto", "reduce", "packed", "unrolled", "scan")

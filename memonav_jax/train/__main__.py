@@ -32,9 +32,9 @@ def parse_args(argv):
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    from memonav_jax.configlib import ConfigError
+    from memonav_jax.checkpoint import CheckpointError
     from memonav_jax.config import load_config
-    from memonav_jax.train.checkpoint import CheckpointError
+    from memonav_jax.configlib import ConfigError
 
     if args.resume and args.config is None and args.run_dir and (Path(args.run_dir) / "config.yaml").is_file():
         args.config = str(Path(args.run_dir) / "config.yaml")  # a resumed run keeps its own config

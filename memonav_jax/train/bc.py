@@ -15,11 +15,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from memonav_jax.acting.actor import Actor
 from memonav_jax.agent import policy
 from memonav_jax.config import BCConfig
 from memonav_jax.env.navenv import EnvParams
 from memonav_jax.train import losses
-from memonav_jax.train.rollout import Actor
 from memonav_jax.train.state import TrainState, apply_gradients
 
 

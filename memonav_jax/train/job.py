@@ -19,14 +19,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from memonav_jax import configlib, parallel
+from memonav_jax import configlib, parallel, world
+from memonav_jax.acting.actor import Actor
 from memonav_jax.agent import policy
+from memonav_jax.checkpoint import Checkpointer, CheckpointError
 from memonav_jax.config import Config
-from memonav_jax.evaluation import evaluate_pool
-from memonav_jax.train import bc, ppo, pretrain, world
-from memonav_jax.train.checkpoint import Checkpointer, CheckpointError
+from memonav_jax.evaluate.batch import evaluate_pool
+from memonav_jax.train import bc, ppo, pretrain
 from memonav_jax.train.logging import RunLogger, progress_bar, short_postfix
-from memonav_jax.train.rollout import Actor
 from memonav_jax.train.state import TrainState, all_finite, new_train_state
 
 

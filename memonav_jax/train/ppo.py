@@ -6,10 +6,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from memonav_jax.acting.actor import Actor, RolloutCarry
 from memonav_jax.config import PPOConfig
 from memonav_jax.env.navenv import EnvParams
 from memonav_jax.train import losses
-from memonav_jax.train.rollout import Actor, RolloutCarry
 from memonav_jax.train.state import TrainState, apply_gradients
 
 

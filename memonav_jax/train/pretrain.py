@@ -16,7 +16,7 @@ from flax import struct
 
 from memonav_jax.config import PretrainConfig
 from memonav_jax.env import render
-from memonav_jax.env.scene import GRID_CELL, Scene, scene_at
+from memonav_jax.env.scenes.scene import GRID_CELL, Scene, scene_at
 
 
 @struct.dataclass

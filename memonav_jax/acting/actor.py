@@ -1,0 +1,247 @@
+"""Rollouts over vmapped envs, and the replay that recomputes the agent along a stored segment.
+
+A segment stores, per step, only what replays it (DESIGN.md "PPO storage"): the pose and episode
+indices (the panorama is re-rendered from them), the frozen F_loc embedding (the memory is rebuilt
+from it), the flags and the PPO quantities — never a 100×512 memory per step.  The agent state at
+the segment start is kept once.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from memonav_jax import parallel
+from memonav_jax.acting import goal_cache
+from memonav_jax.agent import policy
+from memonav_jax.agent.agent_config import AgentConfig
+from memonav_jax.agent.encoders import LocalizationEncoder, RunningMeanAndVar, encoder_input
+from memonav_jax.env.navenv import EnvParams, NavEnv, NavState
+
+GOAL_SLOTS_PER_ENV = 4  # distinct goals per env a replayed segment encodes in one batch (goal_cache)
+PANORAMAS_PER_BATCH = 2048  # encoders over a stored segment run on about this many panoramas at once
+
+
+@struct.dataclass
+class StepRecord:
+    """One step of a segment; a stored segment has leading axes (T, B) on every field.
+
+    episode, goal_index, step: int32; pose: (3,) f32; loc: (D,) f32 F_loc embedding;
+    episode_start, goal_changed, done: bool; action: int32; log_prob, value, reward: f32;
+    have_been, target_score: f32 auxiliary labels of the observation.
+    """
+
+    episode: jnp.ndarray
+    goal_index: jnp.ndarray
+    step: jnp.ndarray
+    pose: jnp.ndarray
+    loc: jnp.ndarray
+    episode_start: jnp.ndarray
+    goal_changed: jnp.ndarray
+    action: jnp.ndarray
+    log_prob: jnp.ndarray
+    value: jnp.ndarray
+    reward: jnp.ndarray
+    done: jnp.ndarray
+    have_been: jnp.ndarray
+    target_score: jnp.ndarray
+
+
+@struct.dataclass
+class RolloutCarry:
+    """What a rollout carries from one step (and one update) to the next; leading axis B."""
+
+    env_state: NavState
+    agent_state: policy.AgentState
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Sums over the episodes that ended in a segment (scalars)."""
+
+    count: jnp.ndarray
+    success: jnp.ndarray
+    spl: jnp.ndarray
+    progress: jnp.ndarray
+    steps: jnp.ndarray
+
+    @staticmethod
+    def of(state: NavState) -> "EpisodeStats":
+        done = state.done.astype(jnp.float32)
+        info = state.info
+        return EpisodeStats(
+            count=done.sum(), success=(done * info["episode/success"]).sum(), spl=(done * info["episode/spl"]).sum(),
+            progress=(done * info["episode/progress"]).sum(), steps=(done * info["episode/steps"]).sum(),
+        )
+
+
+class Actor:
+    """Static glue between the env and the agent: localisation, acting, expert steps, replay."""
+
+    def __init__(self, env: NavEnv, agent_config: AgentConfig, mesh=None):
+        self.env = env
+        self.cfg = agent_config
+        self.mesh = mesh  # a `data` mesh: env-batched arrays made inside jit are pinned to it
+        self.loc_net = LocalizationEncoder(base_width=agent_config.loc_base_width, out_dim=agent_config.embed_dim,
+                                           dtype=policy.compute_dtype(agent_config))
+
+    def localise(self, loc_variables, obs) -> jnp.ndarray:
+        """(B, D) F_loc embeddings of a batch of observations (frozen: no gradient)."""
+        emb = self.loc_net.apply(loc_variables, obs["rgb"], obs["depth"])
+        return jax.lax.stop_gradient(emb)
+
+    def shard(self, tree):
+        """Pins env-batched arrays to the mesh's `data` axis (identity without a mesh)."""
+        return parallel.constrain_envs(tree, self.mesh)
+
+    def reset(self, env_params: EnvParams, key, num_envs: int) -> NavState:
+        """`num_envs` fresh envs on random pool episodes."""
+        return self.shard(jax.vmap(self.env.reset, in_axes=(None, 0))(env_params, jax.random.split(key, num_envs)))
+
+    def initial_carry(self, env_params: EnvParams, key, num_envs: int) -> RolloutCarry:
+        agent_state = self.shard(policy.initial_agent_state(self.cfg, num_envs))
+        return RolloutCarry(env_state=self.reset(env_params, key, num_envs), agent_state=agent_state)
+
+    def env_step(self, env_params: EnvParams, env_state: NavState, action) -> NavState:
+        return jax.vmap(self.env.step, in_axes=(None, 0, 0))(env_params, env_state, action)
+
+    def record(self, state: NavState, loc, action, log_prob, value, next_state: NavState) -> StepRecord:
+        ep, info = state.episode, state.info
+        return StepRecord(
+            episode=ep.episode, goal_index=ep.goal_index, step=ep.step, pose=ep.pose, loc=loc,
+            episode_start=info["episode_start"], goal_changed=info["goal_changed"], action=action,
+            log_prob=log_prob, value=value, reward=next_state.reward, done=next_state.done,
+            have_been=info["have_been"], target_score=info["target_distance_score"],
+        )
+
+    def goal_table(self, variables, env_params: EnvParams, steps: int, batch: int):
+        """Every pool goal's F_vis embedding (P, K, D) for `steps` × `batch` decisions with fixed
+        variables, or None when encoding each decision's goal is cheaper (P·K > steps·batch)."""
+        num_episodes, max_goals = env_params.goal_rgb.shape[:2]
+        if num_episodes * max_goals > steps * batch:
+            return None
+        encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
+        return goal_cache.pool_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth)
+
+    def act(self, variables, loc_variables, carry: RolloutCarry, key, greedy: bool = False, forgetting=None,
+            goal_table=None, sample_keys=None):
+        """One agent decision for the batch: returns (action, log_prob, value, loc, output, agent_state).
+
+        goal_table: optional (P, K, D) pool goal embeddings (`goal_table`) used instead of F_vis on
+        the goal panoramas.  sample_keys: optional (B,) keys, one per env, to sample each env's
+        action with its own key (so an env's actions do not depend on its batch position)."""
+        state = carry.env_state
+        k_net, k_sample = jax.random.split(key)
+        loc = self.localise(loc_variables, state.obs)
+        obs = state.obs
+        if goal_table is not None:
+            obs = with_goal_embedding(obs, goal_table[state.episode.episode, state.episode.goal_index])
+        out, agent_state = policy.agent_step(
+            variables, carry.agent_state, obs, loc, state.info["episode_start"], state.info["goal_changed"],
+            self.cfg, k_net, train=False, forgetting=forgetting,
+        )
+        if sample_keys is None:
+            sampled = jax.random.categorical(k_sample, out.logits)
+        else:
+            sampled = jax.vmap(jax.random.categorical)(sample_keys, out.logits)
+        action = jnp.where(greedy, jnp.argmax(out.logits, axis=-1), sampled).astype(jnp.int32)
+        log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), action[:, None], axis=-1)[:, 0]
+        return action, log_prob, out.value, loc, out, agent_state.replace(prev_action=action)
+
+    def policy_segment(self, variables, loc_variables, env_params, carry: RolloutCarry, key, length: int):
+        """`length` policy steps. Returns (carry, records (T, B), stats, last_value (B,))."""
+        table = self.goal_table(variables, env_params, length + 1, carry.env_state.done.shape[0])
+
+        def body(c, k):
+            action, log_prob, value, loc, _, agent_state = self.act(variables, loc_variables, c, k, goal_table=table)
+            next_state = self.env_step(env_params, c.env_state, action)
+            rec = self.record(c.env_state, loc, action, log_prob, value, next_state)
+            return RolloutCarry(next_state, agent_state), (rec, EpisodeStats.of(next_state))
+
+        keys = jax.random.split(key, length + 1)
+        carry, (records, stats) = jax.lax.scan(body, carry, keys[:-1])
+        _, _, last_value, _, _, _ = self.act(variables, loc_variables, carry, keys[-1], goal_table=table)
+        return carry, records, sum_stats(stats), last_value
+
+    def expert_segment(self, loc_variables, env_params, env_state: NavState, length: int):
+        """`length` shortest-path-expert steps from `env_state`. Returns (state, records, stats).
+
+        The expert needs no network, so the scan only steps the envs; F_loc then embeds the
+        re-rendered observations of the whole segment in large batches (`over_segment`).
+        """
+        expert = jax.vmap(self.env.expert_action, in_axes=(None, 0))
+
+        def body(state, _):
+            action = expert(env_params, state)
+            next_state = self.env_step(env_params, state, action)
+            zeros = jnp.zeros(action.shape, jnp.float32)
+            rec = self.record(state, jnp.zeros(state.obs["rgb"].shape[:1] + (self.cfg.embed_dim,)), action,
+                              zeros, zeros, next_state)
+            return next_state, (rec, EpisodeStats.of(next_state))
+
+        state, (records, stats) = jax.lax.scan(body, env_state, None, length=length)
+        loc = self.over_segment(env_params, records, lambda obs: self.localise(loc_variables, obs))
+        return state, records.replace(loc=loc), sum_stats(stats)
+
+    def over_segment(self, env_params, records: StepRecord, fn, remat: bool = False):
+        """fn(obs of B envs) -> (B, ...) applied to every step of a stored segment (T, B), its
+        observations re-rendered from the stored poses, ≈ PANORAMAS_PER_BATCH panoramas per call.
+        remat: recompute each batch in the backward pass instead of storing its activations."""
+        observe = jax.vmap(self.env.observation_at, in_axes=(None, 0, 0, 0, 0))
+        one_step = lambda rec: fn(observe(env_params, rec.episode, rec.goal_index, rec.pose, rec.step))
+        steps, batch = records.action.shape
+        return jax.lax.map(jax.checkpoint(one_step) if remat else one_step, records,
+                           batch_size=max(1, min(steps, PANORAMAS_PER_BATCH // batch)))
+
+    def updated_input_stats(self, batch_stats: dict, obs) -> dict:
+        """F_vis's running input statistics merged with a batch of observations (current + goal).
+
+        Once per update, on the segment's first observations: the reference updates them on every
+        training forward pass; once per update over B·2 panoramas gives the same estimate cheaply.
+        """
+        stats = batch_stats["visual_encoder"]["input_norm"]
+        x = jnp.concatenate([encoder_input(obs["rgb"], obs["depth"]), encoder_input(obs["goal_rgb"], obs["goal_depth"])])
+        _, new = RunningMeanAndVar().apply({"batch_stats": stats}, x, True, mutable=["batch_stats"])
+        encoder_stats = {**batch_stats["visual_encoder"], "input_norm": new["batch_stats"]}
+        return {**batch_stats, "visual_encoder": encoder_stats}
+
+    def replay(self, variables, env_params, start: policy.AgentState, records: StepRecord, key,
+               train: bool = True, remat: bool = True):
+        """Recomputes the agent's outputs along a stored segment (T, B) from its start state.
+
+        F_vis runs outside the recurrence: over the observations re-rendered from the stored poses
+        in large batches (`over_segment`), and once per distinct goal of the segment
+        (`goal_cache.segment_goal_embeddings`); the memory is rebuilt from the stored F_loc
+        embeddings; previous actions come from the records. Returns PolicyOutput (T, B, ...).
+        """
+        encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
+        goals = goal_cache.segment_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth, records.episode,
+                                                   records.goal_index, GOAL_SLOTS_PER_ENV * records.action.shape[1])
+        frames = self.over_segment(env_params, records, lambda obs: encode(obs["rgb"], obs["depth"]), remat=remat)
+
+        def body(state, xs):
+            rec, frame, goal, k = xs
+            obs = {"embedding": frame, "goal_embedding": goal}
+            out, state = policy.agent_step(variables, state, obs, rec.loc, rec.episode_start, rec.goal_changed,
+                                           self.cfg, k, train=train)
+            return state.replace(prev_action=rec.action), out
+
+        if remat:
+            body = jax.checkpoint(body)
+        keys = jax.random.split(key, records.action.shape[0])
+        _, outputs = jax.lax.scan(body, start, (records, frames, goals, keys))
+        return outputs
+
+
+def with_goal_embedding(obs: dict, goal_embedding: jnp.ndarray) -> dict:
+    """`obs` with the goal panoramas replaced by their embedding (B, D)."""
+    kept = {k: v for k, v in obs.items() if k not in ("goal_rgb", "goal_depth")}
+    return {**kept, "goal_embedding": goal_embedding}
+
+
+def sum_stats(stats: EpisodeStats) -> EpisodeStats:
+    """Sums per-step `EpisodeStats` (T,) into one."""
+    return jax.tree_util.tree_map(lambda x: x.sum(0), stats)

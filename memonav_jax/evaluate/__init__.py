@@ -1,0 +1,2 @@
+"""Jitted batch evaluation of episode datasets (`batch.py`), per-step recordings (`trajectory.py`)
+and the `python -m memonav_jax.evaluate` CLI (`cli.py`)."""

@@ -1,0 +1,6 @@
+"""`python -m memonav_jax.evaluate`: see `cli.py`."""
+
+from memonav_jax.evaluate.cli import main
+
+if __name__ == "__main__":
+    main()

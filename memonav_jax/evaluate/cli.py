@@ -1,0 +1,124 @@
+"""`python -m memonav_jax.evaluate --checkpoint RUN_DIR --episodes FILE [FILE ...] --out OUT.json`
+
+Evaluates every episode of each dataset in parallel (chunked), the episode loop jitted, and
+writes per-dataset metrics (SR, SPL, PR, PPL and the reference code's PPL, with 95 % confidence
+intervals, mean steps, nodes and forgotten nodes) plus per-episode records; prints a markdown
+table (one row per dataset).  The same --seed gives the same numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from memonav_jax.env import metrics
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(prog="python -m memonav_jax.evaluate", description=__doc__.split("\n\n")[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, help="run directory (or its checkpoints/ folder)")
+    p.add_argument("--step", type=int, help="checkpoint step (default: the latest with a policy)")
+    p.add_argument("--episodes", required=True, nargs="+", help="episode dataset JSON file(s)")
+    p.add_argument("--forget", type=float, help="forgetting fraction p (0 disables; default: the config's)")
+    p.add_argument("--greedy", action="store_true", help="argmax actions (default: sampled, as the paper)")
+    p.add_argument("--noise", action="store_true", help="actuation noise on (the paper's protocol)")
+    p.add_argument("--seed", type=int, default=1, help="evaluation seed (default 1, as the reference)")
+    p.add_argument("--devices", type=int, default=0, help="devices to shard episodes over (0 = all visible)")
+    p.add_argument("--limit", type=int, help="evaluate only the first N episodes of each dataset")
+    p.add_argument("--chunk", type=int, default=1024, help="episodes run at once (lower it to save memory)")
+    p.add_argument("--out", required=True, help="output JSON file")
+    p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. env.max_steps=300")
+    args = p.parse_args(argv)
+    if args.forget is not None and not 0.0 <= args.forget < 1.0:
+        p.error(f"--forget must be in [0, 1), got {args.forget}")
+    if args.limit is not None and args.limit <= 0:
+        p.error(f"--limit must be positive, got {args.limit}")
+    if args.chunk <= 0:
+        p.error(f"--chunk must be positive, got {args.chunk}")
+    return args
+
+
+def evaluation_overrides(args) -> list[str]:
+    over = list(args.overrides)
+    if args.noise:
+        over.append("env.motion.noise=true")
+    if args.forget is not None:
+        over += ["agent.forgetting=" + ("true" if args.forget > 0 else "false")]
+        if args.forget > 0:
+            over.append(f"agent.forget_fraction={args.forget}")
+    return over
+
+
+def dataset_name(path: str) -> str:
+    return Path(path).stem
+
+
+def evaluate_dataset(actor, variables, loc_variables, path: str, num_boxes: int, seed: int, chunk: int,
+                     greedy: bool, limit: int | None = None, mesh=None) -> tuple[dict, list[dict]]:
+    """(summary, per-episode records) of one dataset file (its first `limit` episodes if given)."""
+    from memonav_jax import world
+    from memonav_jax.evaluate.batch import evaluate_pool
+
+    eps, params = world.dataset_params(actor.env, path, num_boxes, limit=limit)
+    bar = tqdm(total=len(eps), desc=dataset_name(path), unit="ep")
+    res = evaluate_pool(actor, variables, loc_variables, params, jax.random.PRNGKey(seed), chunk=chunk,
+                        greedy=greedy, progress=bar.update, mesh=mesh)
+    bar.close()
+    pool = jax.device_get(params.pool)
+    batch = metrics.EpisodeBatch(num_goals=np.asarray(pool.num_goals), goals_reached=res["goals_reached"],
+                                 path_length=res["path_length"], leg_lengths=np.asarray(pool.leg_geodesic),
+                                 steps=res["steps"])
+    summary = metrics.summarise(batch)
+    summary["nodes"] = float(res["nodes"].mean())
+    summary["forgotten_nodes"] = float(res["forgotten"].mean())
+    per_episode = [{"episode_id": str(e.episode_id), "scene_id": int(e.scene_id),
+                    **{k: float(res[k][i]) for k in ("success", "spl", "progress", "ppl", "reference_ppl",
+                                                      "path_length", "steps", "nodes", "forgotten")}}
+                   for i, e in enumerate(eps)]
+    return summary, per_episode
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    from memonav_jax import configlib, parallel
+    from memonav_jax.acting.actor import Actor
+    from memonav_jax.acting.restore import load_policy
+    from memonav_jax.checkpoint import CheckpointError
+    from memonav_jax.env.episodes import EpisodeError
+
+    for path in args.episodes:
+        if not os.path.isfile(path):
+            print(f"error: episode file {path} does not exist", file=sys.stderr)
+            return 2
+    try:
+        cfg, actor, variables, loc_variables = load_policy(args.checkpoint, args.step, evaluation_overrides(args))
+        mesh = parallel.make_mesh(args.devices)
+        if mesh.size > 1:
+            actor = Actor(actor.env, actor.cfg, mesh=mesh)
+        results = {}
+        for path in args.episodes:
+            summary, per_episode = evaluate_dataset(actor, variables, loc_variables, path, cfg.scenes.num_boxes,
+                                                    args.seed, args.chunk, args.greedy, args.limit,
+                                                    mesh if mesh.size > 1 else None)
+            results[dataset_name(path)] = {"file": path, "summary": summary, "episodes": per_episode}
+    except (CheckpointError, configlib.ConfigError, EpisodeError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = {"checkpoint": str(args.checkpoint), "seed": args.seed, "greedy": args.greedy, "noise": args.noise,
+           "forget": cfg.agent.forget_fraction if cfg.agent.forgetting else 0.0, "datasets": results}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=1))
+    print(metrics.markdown_table({name: r["summary"] for name, r in results.items()}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

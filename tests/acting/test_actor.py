@@ -1,0 +1,95 @@
+"""Rollout ↔ replay: cached goal embeddings are exact, and a replay reproduces its rollout."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from memonav_jax import world
+from memonav_jax.acting import goal_cache
+from memonav_jax.acting.actor import Actor
+from memonav_jax.agent import policy
+from tests.helpers import tiny_config
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = tiny_config("pool.kind=2goal", "pool.size=6")
+    env = world.make_env(cfg)
+    bank = world.scene_bank(cfg, "train")
+    params = world.episode_params(env, bank, "2goal", 6, seed=3)
+    actor = Actor(env, cfg.agent)
+    hw = (cfg.env.panorama.height, cfg.env.panorama.width)
+    variables = policy.init_params(cfg.agent, jax.random.PRNGKey(0), hw)
+    rgb = jnp.zeros((1, *hw, 3), jnp.uint8)
+    loc_variables = actor.loc_net.init(jax.random.PRNGKey(1), rgb, jnp.zeros((1, *hw, 1)))
+    return cfg, actor, params, variables, loc_variables
+
+
+def _encode(cfg, variables):
+    return functools.partial(policy.encode_panoramas, variables, cfg.agent)
+
+
+def test_pool_table_equals_direct_encoding(setup):
+    cfg, _, params, variables, _ = setup
+    encode = _encode(cfg, variables)
+    table = goal_cache.pool_goal_embeddings(encode, params.goal_rgb, params.goal_depth, chunk=5)
+    p, k = params.goal_rgb.shape[:2]
+    direct = encode(params.goal_rgb.reshape(p * k, *params.goal_rgb.shape[2:]),
+                    params.goal_depth.reshape(p * k, *params.goal_depth.shape[2:]))
+    assert table.shape == (p, k, cfg.agent.embed_dim)
+    np.testing.assert_allclose(table.reshape(p * k, -1), direct, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("capacity", [3, 64], ids=["every_step_fallback", "distinct"])
+def test_segment_embeddings_and_gradients_equal_per_step(setup, capacity):
+    cfg, _, params, variables, _ = setup
+    episode = jnp.array([[0, 1, 2], [0, 1, 2], [4, 1, 2], [4, 5, 2]], jnp.int32)  # (T=4, B=3)
+    goal_index = jnp.array([[0, 0, 1], [1, 0, 1], [0, 0, 1], [0, 1, 1]], jnp.int32)
+    assert int(goal_cache.count_distinct((episode * 2 + goal_index).reshape(-1))) == 6
+
+    def per_step(v):
+        enc = _encode(cfg, v)
+        return jnp.stack([enc(params.goal_rgb[e, g], params.goal_depth[e, g]) for e, g in zip(episode, goal_index)])
+
+    def cached(v):
+        return goal_cache.segment_goal_embeddings(_encode(cfg, v), params.goal_rgb, params.goal_depth,
+                                                  episode, goal_index, capacity)
+
+    np.testing.assert_allclose(cached(variables), per_step(variables), rtol=1e-5, atol=1e-5)
+    weights = jax.random.normal(jax.random.PRNGKey(2), per_step(variables).shape)
+    grad = lambda f: jax.grad(lambda p: jnp.sum(f({**variables, "params": p}) * weights))(variables["params"])
+    for a, b in zip(jax.tree_util.tree_leaves(grad(cached)), jax.tree_util.tree_leaves(grad(per_step))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_replay_reproduces_the_rollout(setup):
+    cfg, actor, params, variables, loc_variables = setup
+    num_envs, length = 3, 12
+    carry = actor.initial_carry(params, jax.random.PRNGKey(4), num_envs)
+    start = carry.agent_state
+    segment = jax.jit(actor.policy_segment, static_argnums=(5,))
+    _, records, _, _ = segment(variables, loc_variables, params, carry, jax.random.PRNGKey(5), length)
+    assert actor.goal_table(variables, params, length + 1, num_envs) is not None  # the rollout used the table
+    out = actor.replay(variables, params, start, records, jax.random.PRNGKey(6), train=False)
+    log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), records.action[..., None], -1)[..., 0]
+    np.testing.assert_allclose(log_prob, records.log_prob, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(out.value, records.value, rtol=1e-4, atol=1e-4)
+
+
+def test_evaluation_results_do_not_depend_on_the_chunk_size(setup):
+    from memonav_jax.evaluate.batch import evaluate_pool
+
+    cfg, actor, params, variables, loc_variables = setup
+    key = jax.random.PRNGKey(8)
+    whole = evaluate_pool(actor, variables, loc_variables, params, key, chunk=6)
+    split = evaluate_pool(actor, variables, loc_variables, params, key, chunk=4)
+    assert whole["steps"].min() < cfg.env.max_steps  # some episodes end early, so sampling mattered
+    for name in ("success", "spl", "steps", "path_length", "nodes"):
+        np.testing.assert_allclose(split[name], whole[name], rtol=1e-5, atol=1e-5, err_msg=name)
+    other = evaluate_pool(actor, variables, loc_variables, params, jax.random.PRNGKey(9), chunk=6)
+    assert not np.array_equal(other["path_length"], whole["path_length"])  # the seed does matter

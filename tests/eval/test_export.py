@@ -1,0 +1,96 @@
+"""Export: the exported step equals the live model; missing or altered artefacts are refused."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from memonav_jax import configlib, exported, world
+from memonav_jax.acting.actor import Actor
+from memonav_jax.agent import policy
+from memonav_jax.checkpoint import Checkpointer
+from memonav_jax.export import export_policy
+from memonav_jax.export import main as export_main
+from memonav_jax.train import job as job_lib
+from tests.helpers import tiny_config
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny untrained policy saved as a run directory, and its export."""
+    cfg = tiny_config()
+    actor = Actor(world.make_env(cfg), cfg.agent)
+    variables = job_lib.fresh_policy(cfg, jax.random.PRNGKey(0))
+    loc = job_lib.fresh_loc(actor, cfg, jax.random.PRNGKey(1))
+    run_dir = tmp_path_factory.mktemp("run")
+    meta = {"stage": "bc", "stage_update": 1, "completed": True, "config": configlib.to_dict(cfg)}
+    Checkpointer(run_dir / "checkpoints").save(1, {"x": jnp.zeros(1)}, meta,
+                                                policy={"variables": variables, "loc_variables": loc})
+    out = tmp_path_factory.mktemp("export")
+    assert export_main(["--checkpoint", str(run_dir), "--out", str(out)]) == 0
+    return cfg, actor, variables, loc, out
+
+
+def observations(cfg, batch, seed):
+    rng = np.random.default_rng(seed)
+    h, w = cfg.env.panorama.height, cfg.env.panorama.width
+    rgb = lambda: jnp.asarray(rng.integers(0, 256, (batch, h, w, 3)), jnp.uint8)
+    depth = lambda: jnp.asarray(rng.random((batch, h, w, 1)), jnp.float32)
+    return {"rgb": rgb(), "depth": depth(), "goal_rgb": rgb(), "goal_depth": depth()}
+
+
+@pytest.mark.parametrize("batch", [1, 7])
+def test_exported_step_equals_the_live_model(trained, batch):
+    cfg, actor, variables, loc, out = trained
+    loaded = exported.load(out)
+    state_live = policy.initial_agent_state(cfg.agent, batch)
+    state_exp = loaded.initial_state(batch)
+    for t in range(3):
+        obs = observations(cfg, batch, t)
+        start = jnp.full((batch,), t == 0)
+        changed = jnp.zeros((batch,), bool)
+        out_live, state_live = policy.agent_step(variables, state_live, obs, actor.localise(loc, obs), start, changed,
+                                                 cfg.agent, jax.random.PRNGKey(0))
+        logits, value, state_exp = loaded.step(obs, state_exp, start, changed)
+        np.testing.assert_allclose(logits, out_live.logits, atol=1e-5, rtol=1e-5)
+        np.testing.assert_allclose(value, out_live.value, atol=1e-5, rtol=1e-5)
+        action = jnp.argmax(out_live.logits, -1).astype(jnp.int32)
+        state_live = state_live.replace(prev_action=action)
+        state_exp = dict(state_exp, prev_action=action)
+
+
+def test_manifest_describes_the_export(trained):
+    _, _, _, _, out = trained
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["format"] == "memonav_jax.exported_policy"
+    assert manifest["observation"]["height"] == 8 and manifest["num_actions"] == 4
+    assert set(manifest["sha256"]) == {"policy_step.stablehlo", "params.npz", "initial_state.npz"}
+
+
+def test_altered_or_missing_artefacts_are_refused(trained, tmp_path):
+    import shutil
+
+    _, _, _, _, out = trained
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    params = copy / "params.npz"
+    params.write_bytes(params.read_bytes()[:-10] + b"0123456789")
+    with pytest.raises(exported.ExportError, match="altered"):
+        exported.load(copy)
+    params.unlink()
+    with pytest.raises(exported.ExportError, match="missing"):
+        exported.load(copy)
+    (copy / "manifest.json").write_text("{}")
+    with pytest.raises(exported.ExportError, match="unknown export format"):
+        exported.load(copy)
+    with pytest.raises(exported.ExportError, match="not an export directory"):
+        exported.load(tmp_path)
+
+
+def test_export_of_a_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
+    assert export_main(["--checkpoint", str(tmp_path / "nope"), "--out", str(tmp_path / "e")]) == 2
+    assert "does not exist" in capsys.readouterr().err
