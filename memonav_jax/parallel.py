@@ -79,11 +79,6 @@ def replicate(tree, mesh: Mesh):
     return jax.tree_util.tree_map(lambda x: jax.device_put(jax.numpy.asarray(x), replicated(mesh)), tree)
 
 
-def shardings_like(tree):
-    """The sharding of every leaf of a placed tree (for `jax.jit(out_shardings=...)`)."""
-    return jax.tree_util.tree_map(lambda x: x.sharding, tree)
-
-
 def constrain_envs(tree, mesh: Mesh | None):
     """Inside jit: pins leaves with a leading env axis to the `data` sharding (no-op without a mesh)."""
     if mesh is None:

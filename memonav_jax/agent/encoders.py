@@ -78,16 +78,6 @@ class ResNetConfig:
         return tuple(self.base_width * 2**stage for stage in range(len(self.blocks)))
 
 
-def default_visual_resnet() -> ResNetConfig:
-    """F_vis backbone of the reference: GroupNorm ResNet-18, base 32."""
-    return ResNetConfig(base_width=32)
-
-
-def default_localization_resnet() -> ResNetConfig:
-    """F_loc backbone: ResNet-18, base 64, GroupNorm (see the module docstring for why)."""
-    return ResNetConfig(base_width=64)
-
-
 def encoder_input(rgb: jnp.ndarray, depth: jnp.ndarray) -> jnp.ndarray:
     """Stack a panorama into the network input.
 

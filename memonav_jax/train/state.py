@@ -29,11 +29,6 @@ class TrainState:
         return {"params": self.params, "batch_stats": self.batch_stats}
 
 
-def adam(lr: float, max_grad_norm: float, eps: float = 1e-8) -> optax.GradientTransformation:
-    """Adam behind global-norm gradient clipping."""
-    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr, eps=eps))
-
-
 def new_train_state(variables: dict, loc_variables: dict, optimizer: optax.GradientTransformation, key) -> TrainState:
     """A fresh state for a stage: optimiser initialised on `variables['params']`."""
     params = variables["params"]
@@ -46,10 +41,6 @@ def new_train_state(variables: dict, loc_variables: dict, optimizer: optax.Gradi
 def apply_gradients(state: TrainState, grads, optimizer: optax.GradientTransformation) -> TrainState:
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     return state.replace(params=optax.apply_updates(state.params, updates), opt_state=opt_state)
-
-
-def global_norm(tree) -> jnp.ndarray:
-    return optax.global_norm(tree)
 
 
 def all_finite(tree) -> jnp.ndarray:
