@@ -15,7 +15,7 @@ Two implementations that must agree:
 
 Fields are built off the hot path (episode-pool construction); per step the env only calls
 `distance_at` on a stored field.  `expert_action` is the shortest-path follower used for
-behaviour cloning (REFERENCE.md §10.1: goal radius 0.5 m).
+behaviour cloning; its STOP radius is set against the env's success radius (`expert_for`).
 """
 
 from __future__ import annotations
@@ -32,6 +32,10 @@ from scipy.sparse.csgraph import dijkstra
 from memonav_jax.env.scenes.scene import GRID_CELL
 
 STOP, FORWARD, LEFT, RIGHT = 0, 1, 2, 3
+# The expert stops this much inside the env's success radius: more than the few centimetres a
+# bilinear distance lookup or a noisy step can be off, less than one 0.25 m forward step, so only a
+# band under a step wide just outside the expert's radius is labelled FORWARD while STOP succeeds.
+STOP_MARGIN = 0.2
 SQRT2 = math.sqrt(2.0)
 SIDE_STEPS = ((1, 0), (-1, 0), (0, 1), (0, -1))
 DIAGONAL_STEPS = ((1, 1), (1, -1), (-1, 1), (-1, -1))
@@ -198,7 +202,9 @@ def distance_at(field, xy) -> jnp.ndarray:
 class ExpertConfig:
     """Settings of the shortest-path follower (`expert_action`).
 
-    stop_radius: STOP when the geodesic distance is below it (REFERENCE §10.1: 0.5 m).
+    stop_radius: STOP when the geodesic distance is below it.  The reference's 0.5 m against a
+      1 m success radius labels every state 0.5–1 m from the goal FORWARD although STOP would
+      succeed there; `expert_for` sets it to the success radius − STOP_MARGIN.
     forward_step: metres of a forward move (the landing point scored per heading); keep it
       equal to the motion's forward step.
     num_headings: absolute headings scored, evenly spaced over 360°.
@@ -235,6 +241,14 @@ class ExpertConfig:
         for name in ("wall_penalty", "cone_penalty", "forward_slack"):
             if getattr(self, name) < 0:
                 raise ValueError(f"expert.{name} must be non-negative, got {getattr(self, name)}")
+
+
+def expert_for(success_distance: float, **overrides) -> ExpertConfig:
+    """The expert of an env whose STOP succeeds within `success_distance` metres: it stops once
+    the geodesic distance is below success_distance − STOP_MARGIN (0.8 m for the default 1 m)."""
+    if success_distance <= STOP_MARGIN:
+        raise ValueError(f"success_distance must exceed the expert's STOP margin {STOP_MARGIN} m, got {success_distance}")
+    return ExpertConfig(**{"stop_radius": success_distance - STOP_MARGIN, **overrides})
 
 
 def _cell_finite(field: jnp.ndarray, cells: jnp.ndarray) -> jnp.ndarray:

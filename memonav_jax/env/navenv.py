@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from memonav_jax.env import geodesic, motion, render
+from memonav_jax.env import geodesic, metrics, motion, render
 from memonav_jax.env.episodes import EpisodePool
 from memonav_jax.env.mjx_import import mjx
 from memonav_jax.env.mjx_model import put_template, scene_model
@@ -258,20 +258,22 @@ class NavEnv:
         return NavState(episode=next_ep, obs=self.observe(params, next_ep), reward=reward, done=done, info=info)
 
     def episode_measures(self, params: EnvParams, ep: EpisodeState, goals_reached, finished_all) -> dict:
-        """Measures of the episode as it stands (read them where `done`): paper SR/SPL/PR/PPL."""
-        num_goals = params.pool.num_goals[ep.episode]
-        shortest = jnp.sum(params.pool.leg_geodesic[ep.episode])
-        first_leg = params.pool.leg_geodesic[ep.episode, 0]
-        progress = goals_reached / num_goals
-        walked = ep.path_length
+        """Measures of the episode as it stands (read them where `done`): the paper's SR/SPL/PR/PPL
+        (`metrics.episode_metrics`); `finished_all` (bool) equals goals_reached == num_goals."""
+        del finished_all
+        batch = metrics.EpisodeBatch(
+            num_goals=params.pool.num_goals[ep.episode], goals_reached=jnp.asarray(goals_reached, jnp.int32),
+            path_length=ep.path_length, leg_lengths=params.pool.leg_geodesic[ep.episode].astype(jnp.float32),
+            steps=ep.step)
+        scores = metrics.episode_metrics(batch)
         return {
-            "episode/success": finished_all.astype(jnp.float32),
-            "episode/spl": jnp.where(finished_all, shortest / jnp.maximum(jnp.maximum(walked, shortest), 1e-6), 0.0),
-            "episode/progress": progress,
-            "episode/ppl": progress * shortest / jnp.maximum(jnp.maximum(walked, shortest), 1e-6),
-            "episode/reference_ppl": progress * first_leg / jnp.maximum(jnp.maximum(walked, first_leg), 1e-6),
-            "episode/goals_reached": goals_reached,
-            "episode/path_length": walked,
+            "episode/success": scores["sr"].astype(jnp.float32),
+            "episode/spl": scores["spl"].astype(jnp.float32),
+            "episode/progress": scores["pr"].astype(jnp.float32),
+            "episode/ppl": scores["ppl"].astype(jnp.float32),
+            "episode/reference_ppl": scores["reference_ppl"].astype(jnp.float32),
+            "episode/goals_reached": batch.goals_reached,
+            "episode/path_length": ep.path_length,
             "episode/steps": ep.step,
         }
 
@@ -279,7 +281,7 @@ class NavEnv:
         """The shortest-path follower's action at the current state (for behaviour cloning)."""
         ep = state.episode
         field = params.pool.fields[ep.episode, ep.goal_index].astype(jnp.float32)
-        cfg = geodesic.ExpertConfig() if expert_cfg is None else expert_cfg
+        cfg = geodesic.expert_for(self.config.success_distance) if expert_cfg is None else expert_cfg
         return geodesic.expert_action(field, ep.pose, cfg)
 
 

@@ -12,6 +12,8 @@ Kinds (REFERENCE.md §11, DESIGN.md "Episodes"):
   * ``1goal_easy`` / ``1goal_medium`` / ``1goal_hard``: one goal whose geodesic distance from the
     start is 1.5–3 / 3–5 / 5–10 m; ``1goal_random``: 1.5–10 m (the IL collection range).
     The start yaw is random.
+  * ``imitation``: a training mix (`MIXED_KINDS`): each episode is ``1goal_random`` with
+    probability 1/2, else ``2goal``, ``3goal`` or ``4goal``; pools pad to 4 goals.
   * ``2goal`` / ``3goal`` / ``4goal``, the five rules of the multi-goal generator:
       1. no obstacle near a goal: every goal is at least `goal_clearance` (0.4 m) from any
          obstacle surface (and the house border);
@@ -46,6 +48,7 @@ from memonav_jax.env.episodes.episode import (
     FORMAT,
     GEODESIC_TOLERANCE,
     KINDS,
+    MIXED_KINDS,
     MULTI_GOAL_COUNTS,
     ONE_GOAL_RANGES,
     VERSION,

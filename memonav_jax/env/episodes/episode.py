@@ -19,7 +19,10 @@ ONE_GOAL_RANGES = {
     "1goal_random": (1.5, 10.0),
 }
 MULTI_GOAL_COUNTS = {"2goal": 2, "3goal": 3, "4goal": 4}
-KINDS = tuple(ONE_GOAL_RANGES) + tuple(MULTI_GOAL_COUNTS)
+# A mixed kind draws each episode's kind with these probabilities ("imitation": the training mix of
+# the imitation stages, 1-goal episodes over the whole 1.5–10 m range and 2–4-goal episodes).
+MIXED_KINDS = {"imitation": {"1goal_random": 0.5, "2goal": 1 / 6, "3goal": 1 / 6, "4goal": 1 / 6}}
+KINDS = tuple(ONE_GOAL_RANGES) + tuple(MULTI_GOAL_COUNTS) + tuple(MIXED_KINDS)
 GEODESIC_TOLERANCE = 0.3  # metres a recorded leg may differ from the recomputed one
 
 
@@ -58,6 +61,8 @@ class EpisodeConfig:
 def num_goals_of(kind: str) -> int:
     """Goals per episode of `kind` (one of KINDS)."""
     check_kind(kind)
+    if kind in MIXED_KINDS:
+        return max(num_goals_of(k) for k in MIXED_KINDS[kind])
     return MULTI_GOAL_COUNTS.get(kind, 1)
 
 

@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from memonav_jax.env.episodes.episode import (
+    MIXED_KINDS,
     MULTI_GOAL_COUNTS,
     ONE_GOAL_RANGES,
     Episode,
@@ -134,6 +135,9 @@ def sample_episodes(scene: Scene, kind: str, count: int, rng: np.random.Generato
 
 
 def _sample_one(geo: _SceneGeodesics, kind: str, cfg: EpisodeConfig, scene_id: int, index: int, rng) -> Episode:
+    if kind in MIXED_KINDS:
+        names, weights = zip(*MIXED_KINDS[kind].items())
+        kind = names[rng.choice(len(names), p=np.asarray(weights) / np.sum(weights))]
     for _ in range(cfg.max_tries):
         geo.forget()
         if kind in ONE_GOAL_RANGES:
