@@ -15,13 +15,15 @@ class RunLogger:
 
     `resume_step`: the global step of the checkpoint a resumed run continues from; records after
     it (of updates the resumed run redoes) are dropped from metrics.jsonl so each step appears once.
+    Without it the run is a new one and metrics.jsonl starts empty (a run killed before its first
+    checkpoint leaves records that no resume can continue).
     """
 
     def __init__(self, run_dir: Path, tensorboard: bool = True, resume_step: int | None = None):
         self.path = Path(run_dir) / "metrics.jsonl"
         if resume_step is not None and self.path.is_file():
             drop_records_after(self.path, resume_step)
-        self.file = self.path.open("a")
+        self.file = self.path.open("a" if resume_step is not None else "w")
         self.writer = None
         if tensorboard:
             from tensorboardX import SummaryWriter
@@ -47,9 +49,10 @@ class RunLogger:
 
 
 def drop_records_after(path: Path, step: int) -> None:
-    """Rewrites a metrics.jsonl without its records of steps > `step` (unreadable lines are kept)."""
+    """Rewrites a metrics.jsonl without its records of steps > `step` and without a last line cut
+    short (no newline: a process killed while writing it); other unreadable lines are kept."""
     kept = []
-    for line in path.read_text().splitlines():
+    for line in path.read_text().split("\n")[:-1]:  # after the last newline: nothing, or a cut-short write
         try:
             later = int(json.loads(line)["step"]) > step
         except (ValueError, KeyError, TypeError):
