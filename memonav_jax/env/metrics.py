@@ -17,9 +17,13 @@ A ratio l / max(p, l) that is 0/0 or ∞/∞ counts as 0 (habitat counts a NaN S
 K = 1, SPL = PPL = reference_ppl and SR = PR.
 
 Host side: `EpisodeRecord` (one finished episode) → `summarise` (means, CIs) → `markdown_table`.
-Jittable: the per-episode formulas accept numpy or jax arrays (jax in → jax out), and
-`EvalTally` / `tally_step` accumulate path length, steps and goals reached inside a jitted,
-vmapped evaluation loop.
+Jittable: the per-episode formulas accept numpy or jax arrays (jax in → jax out); `NavEnv` and
+the batch evaluation compute their episode measures with them.
+
+STOP diagnostics (is STOP called because the goal is in view, or by a clock?): `StopTally` holds
+per-env sums that a jitted loop accumulates step by step (`tally_stops`); `stop_summary` turns them
+into slash-namespaced scalars; `stop_diagnostics` does both for (T, B) arrays of a training stage;
+`per_action_accuracy` is the imitation stages' accuracy per expert action.
 """
 
 from __future__ import annotations
@@ -39,6 +43,10 @@ PER_EPISODE_KEYS = ("sr", "spl", "pr", "ppl", "reference_ppl", "steps", "path_le
                     "shortest_path", "goals_reached")
 DEFAULT_COLUMNS = (("SR / PR", "pr"), ("SPL / PPL", "ppl"))
 PERCENT_KEYS = frozenset({"sr", "spl", "pr", "ppl", "reference_ppl"})
+ACTION_NAMES = ("stop", "forward", "left", "right")  # the env's action ids 0..3
+DISTANCE_EDGES = (0.5, 1.0, 2.0)  # metres; the buckets < 0.5, 0.5–1, 1–2, ≥ 2 of P(STOP)
+DISTANCE_BUCKETS = ("lt_0.5m", "0.5_1m", "1_2m", "gt_2m")
+STOP_PERCENTILES = (5, 50, 95)
 
 
 # ----------------------------------------------------------------------------- settings
@@ -65,11 +73,6 @@ class SummaryConfig:
             raise ValueError(f"confidence must lie in (0, 1), e.g. 0.95; got {self.confidence}")
         if self.bootstrap_samples < 1:
             raise ValueError(f"bootstrap_samples must be at least 1, got {self.bootstrap_samples}")
-
-
-def default_summary_config() -> SummaryConfig:
-    """Normal-approximation 95 % intervals."""
-    return SummaryConfig()
 
 
 # ----------------------------------------------------------------------------- episode inputs
@@ -231,53 +234,154 @@ def episode_metrics(batch: EpisodeBatch) -> dict:
     )
 
 
-# ----------------------------------------------------------------------------- jitted tally
+# ----------------------------------------------------------------------------- STOP diagnostics
 
 
 @struct.dataclass
-class EvalTally:
-    """Running per-env totals of an evaluation episode (E envs).
+class StopTally:
+    """Per-env STOP sums over the steps of an episode (B envs; numpy or jax arrays).
 
-    path_length:   (E,) float32, metres walked while the episode was running.
-    steps:         (E,) int32, actions taken while running.
-    goals_reached: (E,) int32.
-    finished:      (E,) bool, the episode has ended; later steps add nothing.
+    calls:          (B,) int, STOP actions chosen.
+    hits:           (B,) int, STOP actions chosen within the success radius of the current goal.
+    came_within:    (B,) bool, the agent stood within the radius at some step.
+    stopped_within: (B,) bool, it chose STOP at such a step.
+    bucket_steps:   (B, 4) int, steps per distance bucket (`DISTANCE_BUCKETS`).
+    bucket_p_stop:  (B, 4) float, the policy's P(STOP) summed over those steps.
+    bucket_stops:   (B, 4) int, STOP actions chosen in those steps.
     """
 
-    path_length: jax.Array
-    steps: jax.Array
-    goals_reached: jax.Array
-    finished: jax.Array
+    calls: np.ndarray
+    hits: np.ndarray
+    came_within: np.ndarray
+    stopped_within: np.ndarray
+    bucket_steps: np.ndarray
+    bucket_p_stop: np.ndarray
+    bucket_stops: np.ndarray
 
 
-def init_tally(num_envs: int) -> EvalTally:
-    """Zero totals for ``num_envs`` envs."""
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be at least 1, got {num_envs}")
-    zeros = jnp.zeros((num_envs,), jnp.int32)
-    return EvalTally(jnp.zeros((num_envs,), jnp.float32), zeros, zeros, jnp.zeros((num_envs,), bool))
+def empty_stop_tally(num_envs: int, xp=jnp) -> StopTally:
+    """Zero sums for `num_envs` envs (jax arrays for a scan carry, or numpy with xp=np)."""
+    counts = xp.zeros((num_envs,), xp.int32)
+    flags = xp.zeros((num_envs,), bool)
+    buckets = xp.zeros((num_envs, len(DISTANCE_BUCKETS)), xp.int32)
+    return StopTally(counts, counts, flags, flags, buckets, buckets.astype(xp.float32), buckets)
 
 
-def tally_step(tally: EvalTally, prev_xy, xy, goal_reached, episode_done) -> EvalTally:
-    """Adds one step: (E, 2) positions before/after, (E,) bool goal reached, (E,) bool done.
+def distance_buckets(distance):
+    """One-hot distance bucket per entry: (...) metres → (..., 4) bool (< 0.5, 0.5–1, 1–2, ≥ 2 m)."""
+    xp = _xp(distance)
+    index = xp.digitize(xp.asarray(distance), xp.asarray(DISTANCE_EDGES))
+    return index[..., None] == xp.arange(len(DISTANCE_BUCKETS))
 
-    Envs whose episode had already finished are left unchanged (no auto-reset is counted).
-    """
-    running = ~tally.finished
-    step_length = jnp.linalg.norm(jnp.asarray(xy) - jnp.asarray(prev_xy), axis=-1)
-    return EvalTally(
-        path_length=tally.path_length + jnp.where(running, step_length, 0.0),
-        steps=tally.steps + running.astype(jnp.int32),
-        goals_reached=tally.goals_reached + (running & goal_reached).astype(jnp.int32),
-        finished=tally.finished | (running & episode_done),
+
+def tally_stops(tally: StopTally, stop_prob, stopped, distance, success_radius: float, valid) -> StopTally:
+    """Adds one step of B envs: P(STOP) (B,), STOP chosen (B,) bool, geodesic distance to the current
+    goal where the action was chosen (B,) metres, and (B,) bool `valid` (steps of a running episode)."""
+    xp = _xp(tally.calls, stop_prob, distance)
+    valid = xp.asarray(valid, bool)
+    chosen = xp.asarray(stopped, bool) & valid
+    within = (xp.asarray(distance) < success_radius) & valid
+    bucket = distance_buckets(distance) & valid[..., None]
+    return StopTally(
+        calls=tally.calls + chosen,
+        hits=tally.hits + (chosen & within),
+        came_within=tally.came_within | within,
+        stopped_within=tally.stopped_within | (chosen & within),
+        bucket_steps=tally.bucket_steps + bucket,
+        bucket_p_stop=tally.bucket_p_stop + xp.where(bucket, xp.asarray(stop_prob)[..., None], 0.0),
+        bucket_stops=tally.bucket_stops + (bucket & chosen[..., None]),
     )
 
 
-def batch_from_tally(tally: EvalTally, num_goals, leg_lengths) -> EpisodeBatch:
-    """An `EpisodeBatch` from final totals: (E,) goal counts and (E, G) padded legs."""
-    return EpisodeBatch(num_goals=jnp.asarray(num_goals), goals_reached=tally.goals_reached,
-                        path_length=tally.path_length, leg_lengths=jnp.asarray(leg_lengths),
-                        steps=tally.steps)
+def _ratio(numerator, denominator):
+    """numerator / denominator, 0 where the denominator is 0 (the count keys tell those apart)."""
+    xp = _xp(numerator, denominator)
+    numerator, denominator = xp.asarray(numerator, xp.float32), xp.asarray(denominator, xp.float32)
+    return xp.where(denominator > 0, numerator / xp.maximum(denominator, 1.0), 0.0)
+
+
+def stop_summary(tally: StopTally, stop_distance, stop_mask) -> dict:
+    """Scalars over all B envs of `tally` and the distances at which STOP was chosen.
+
+    stop_distance: (N,) metres; stop_mask: (N,) bool, which entries count.  Returns, with every
+    ratio 0 where its count is 0 (so the dict stays finite inside a training log):
+      stop/precision   STOP calls within the radius / STOP calls;  stop/calls the denominator.
+      stop/recall      envs that chose STOP within the radius / envs that came within it;
+                       stop/near the denominator.
+      stop/p_stop_<b>  mean policy P(STOP) over the steps of distance bucket <b>;
+      stop/freq_<b>    share of those steps where STOP was chosen;  stop/steps_<b> their count.
+      stop/distance_mean, stop/distance_p5, _p50, _p95   of the counted stop distances;
+                       stop/stops their count.
+    """
+    xp = _xp(tally.calls, stop_distance)
+    near = xp.sum(tally.came_within)
+    out = {
+        "stop/precision": _ratio(xp.sum(tally.hits), xp.sum(tally.calls)),
+        "stop/calls": xp.sum(tally.calls),
+        "stop/recall": _ratio(xp.sum(tally.stopped_within), near),
+        "stop/near": near,
+    }
+    steps = xp.sum(tally.bucket_steps, axis=0)
+    p_stop, stops = xp.sum(tally.bucket_p_stop, axis=0), xp.sum(tally.bucket_stops, axis=0)
+    for i, name in enumerate(DISTANCE_BUCKETS):
+        out[f"stop/p_stop_{name}"] = _ratio(p_stop[i], steps[i])
+        out[f"stop/freq_{name}"] = _ratio(stops[i], steps[i])
+        out[f"stop/steps_{name}"] = steps[i]
+    out.update(stop_distance_stats(stop_distance, stop_mask))
+    return out
+
+
+def stop_distance_stats(stop_distance, stop_mask) -> dict:
+    """Mean and `STOP_PERCENTILES` (linear interpolation) of the (N,) distances where (N,) `stop_mask`;
+    all 0 when no entry counts."""
+    xp = _xp(stop_distance, stop_mask)
+    mask = xp.asarray(stop_mask, bool)
+    count = xp.sum(mask)
+    masked = xp.where(mask, xp.asarray(stop_distance, xp.float32), xp.nan)
+    some = count > 0
+    filled = xp.where(some, masked, 0.0)  # all-NaN input would warn (numpy) and give NaN
+    out = {"stop/stops": count,
+           "stop/distance_mean": xp.where(some, xp.nansum(filled) / xp.maximum(count, 1), 0.0)}
+    for q, value in zip(STOP_PERCENTILES, xp.nanpercentile(filled, xp.asarray(STOP_PERCENTILES))):
+        out[f"stop/distance_p{q}"] = xp.where(some, value, 0.0)
+    return out
+
+
+def stop_diagnostics(stop_prob, stopped, distance, success_radius: float, valid) -> dict:
+    """The `stop_summary` scalars of a (T, B) training segment.
+
+    stop_prob: (T, B) policy P(STOP); stopped: (T, B) bool, STOP chosen; distance: (T, B) geodesic
+    metres to the current goal where the action was chosen; valid: (T, B) bool, steps that count.
+    Recall counts each env column as one episode (exact when no env starts a new episode inside the
+    segment); the stop distances are those of every valid STOP call.  Jittable.
+    """
+    shapes = {name: np.shape(x) for name, x in (("stop_prob", stop_prob), ("stopped", stopped),
+                                                 ("distance", distance), ("valid", valid))}
+    if len(set(shapes.values())) != 1 or len(shapes["stop_prob"]) != 2:
+        raise ValueError(f"stop_diagnostics needs four (T, B) arrays of one shape, got {shapes}")
+    xp = _xp(stop_prob, stopped, distance, valid)
+    per_step = tally_stops(empty_stop_tally(shapes["stop_prob"][1], xp), stop_prob, stopped, distance,
+                           success_radius, valid)  # every field broadcast to (T, B, ...)
+    tally = jax.tree.map(lambda x: x.any(axis=0) if x.dtype == bool else x.sum(axis=0), per_step)
+    chosen = xp.asarray(stopped, bool) & xp.asarray(valid, bool)
+    return stop_summary(tally, xp.asarray(distance).reshape(-1), chosen.reshape(-1))
+
+
+def per_action_accuracy(logits, labels, valid) -> dict:
+    """Argmax accuracy per expert label: {"acc/stop", "acc/forward", "acc/left", "acc/right"}.
+
+    logits: (T, B, 4); labels: (T, B) int action ids; valid: (T, B) bool, steps that count.  Each
+    value is (valid steps labelled a whose argmax is a) / (valid steps labelled a), 0 when none is.
+    """
+    if np.shape(logits)[-1] != len(ACTION_NAMES) or np.shape(logits)[:-1] != np.shape(labels) \
+            or np.shape(labels) != np.shape(valid):
+        raise ValueError(f"per_action_accuracy needs logits (T, B, {len(ACTION_NAMES)}), labels and valid (T, B); "
+                         f"got {np.shape(logits)}, {np.shape(labels)}, {np.shape(valid)}")
+    xp = _xp(logits, labels, valid)
+    labels, valid = xp.asarray(labels), xp.asarray(valid, bool)
+    correct = (xp.argmax(xp.asarray(logits), axis=-1) == labels) & valid
+    return {f"acc/{name}": _ratio(xp.sum(correct & (labels == a)), xp.sum(valid & (labels == a)))
+            for a, name in enumerate(ACTION_NAMES)}
 
 
 def records_from_batch(batch: EpisodeBatch, dataset: str = "") -> list[EpisodeRecord]:

@@ -11,15 +11,14 @@ from memonav_jax.env.metrics import (
     EpisodeRecord,
     SummaryConfig,
     batch_from_records,
-    batch_from_tally,
     episode_metrics,
-    init_tally,
     markdown_table,
     mean_interval,
+    per_action_accuracy,
     records_from_batch,
+    stop_diagnostics,
     summarise,
     summarise_by_dataset,
-    tally_step,
 )
 
 Z95 = 1.959964  # two-sided 95 % normal quantile
@@ -124,31 +123,76 @@ def test_jitted_metrics_match_numpy(hand_batch):
         np.testing.assert_allclose(np.asarray(jitted[key]), host[key], atol=1e-6, err_msg=key)
 
 
-def test_tally_step_accumulates_until_done():
-    # env 0: (0,0)→(3,4) walks 5 m, then STOP on its goal (done) at step 2; step 3's jump to
-    #        (10,10) (an auto-reset) must not count → p = 5, steps 2, 1 goal.
-    # env 1: (0,0)→(1,0)→(1,1)→(1,2): 1 m a step, never done → p = 3, steps 3, 0 goals.
-    xy = jnp.array([[[0, 0], [0, 0]], [[3, 4], [1, 0]], [[3, 4], [1, 1]], [[10, 10], [1, 2]]],
-                   jnp.float32)
-    reached = jnp.array([[False, False], [True, False], [False, False]])
-    done = jnp.array([[False, False], [True, False], [True, False]])
+def test_records_from_a_device_batch_round_trip(hand_batch):
+    device = jax.tree.map(jnp.asarray, hand_batch)
+    records = records_from_batch(device, dataset="t")
+    assert records[0] == rec(1, 1, 5.0, [4.0], steps=30, dataset="t")
+    np.testing.assert_allclose(episode_metrics(batch_from_records(records))["spl"],
+                               expected_column(2), atol=1e-6)
 
-    @jax.jit
-    def run(xy, reached, done):
-        def body(tally, step):
-            prev, now, hit, end = step
-            return tally_step(tally, prev, now, hit, end), None
-        return jax.lax.scan(body, init_tally(2), (xy[:-1], xy[1:], reached, done))[0]
 
-    tally = run(xy, reached, done)
-    np.testing.assert_allclose(tally.path_length, [5.0, 3.0])
-    np.testing.assert_array_equal(tally.steps, [2, 3])
-    np.testing.assert_array_equal(tally.goals_reached, [1, 0])
-    np.testing.assert_array_equal(tally.finished, [True, False])
-    records = records_from_batch(batch_from_tally(tally, [1, 1], [[4.0], [2.0]]), dataset="t")
-    # env 0: SPL = 4 / max(5, 4) = 0.8; env 1 failed
-    assert records[0] == rec(1, 1, 5.0, [4.0], steps=2, dataset="t")
-    np.testing.assert_allclose(episode_metrics(batch_from_records(records))["spl"], [0.8, 0.0])
+# Three envs, four steps, success radius 1 m.  Distances to the current goal where each action
+# was chosen, P(STOP), whether STOP was chosen; env 2's last step is not valid (its episode ended).
+#            t=0            t=1            t=2            t=3
+STOP_DISTANCE = [[2.5, 1.5, 0.4], [1.2, 0.9, 0.4], [0.7, 0.6, 3.0], [0.3, 1.4, 9.0]]
+STOP_PROB = [[0.1, 0.2, 0.6], [0.2, 0.5, 0.7], [0.4, 0.1, 0.3], [0.8, 0.6, 0.9]]
+STOP_CHOSEN = [[False, False, False], [False, False, True], [False, False, True], [True, True, True]]
+STOP_VALID = [[True] * 3, [True] * 3, [True] * 3, [True, True, False]]
+
+
+@pytest.mark.parametrize("backend", [np.asarray, jnp.asarray])
+def test_stop_diagnostics_by_hand(backend):
+    arrays = [backend(np.array(a, dtype)) for a, dtype in ((STOP_PROB, np.float32), (STOP_CHOSEN, bool),
+                                                            (STOP_DISTANCE, np.float32), (STOP_VALID, bool))]
+    out = jax.jit(stop_diagnostics, static_argnums=3)(*arrays[:3], 1.0, arrays[3]) if backend is jnp.asarray \
+        else stop_diagnostics(*arrays[:3], 1.0, arrays[3])
+    # valid STOP calls: env 0 t3 at 0.3 m (hit), env 1 t3 at 1.4 m (miss), env 2 t1 at 0.4 m (hit),
+    # env 2 t2 at 3.0 m (miss); env 2 t3 is not valid → precision 2 / 4
+    assert float(out["stop/calls"]) == 4 and float(out["stop/precision"]) == pytest.approx(0.5)
+    # all three envs came within 1 m (0.7; 0.9 and 0.6; 0.4); env 1 never chose STOP there → 2 / 3
+    assert float(out["stop/near"]) == 3 and float(out["stop/recall"]) == pytest.approx(2 / 3)
+    # buckets of the 11 valid steps: < 0.5: 0.4, 0.4, 0.3 (P 0.6, 0.7, 0.8; STOP at the last two)
+    assert float(out["stop/steps_lt_0.5m"]) == 3
+    assert float(out["stop/p_stop_lt_0.5m"]) == pytest.approx(0.7)
+    assert float(out["stop/freq_lt_0.5m"]) == pytest.approx(2 / 3)
+    # 0.5–1: 0.9, 0.7, 0.6 (P 0.5, 0.4, 0.1; no STOP); 1–2: 1.5, 1.2, 1.4 (P 0.2, 0.2, 0.6; one STOP)
+    assert float(out["stop/p_stop_0.5_1m"]) == pytest.approx(1 / 3)
+    assert float(out["stop/freq_0.5_1m"]) == 0.0
+    assert float(out["stop/p_stop_1_2m"]) == pytest.approx(1 / 3)
+    assert float(out["stop/freq_1_2m"]) == pytest.approx(1 / 3)
+    # ≥ 2: 2.5, 3.0 (P 0.1, 0.3; STOP at 3.0); 9.0 is not valid
+    assert float(out["stop/steps_gt_2m"]) == 2 and float(out["stop/p_stop_gt_2m"]) == pytest.approx(0.2)
+    assert float(out["stop/freq_gt_2m"]) == pytest.approx(0.5)
+    # stop distances 0.3, 0.4, 1.4, 3.0: mean 1.275; linear percentiles at ranks 0.15, 1.5, 2.85:
+    # 0.3 + 0.15 · 0.1 = 0.315, (0.4 + 1.4) / 2 = 0.9, 1.4 + 0.85 · 1.6 = 2.76
+    assert float(out["stop/stops"]) == 4 and float(out["stop/distance_mean"]) == pytest.approx(1.275)
+    for key, value in (("p5", 0.315), ("p50", 0.9), ("p95", 2.76)):
+        assert float(out[f"stop/distance_{key}"]) == pytest.approx(value, abs=1e-6), key
+
+
+def test_stop_diagnostics_without_any_stop_stay_finite():
+    out = stop_diagnostics(np.full((2, 1), 0.3), np.zeros((2, 1), bool), np.array([[3.0], [2.5]]), 1.0,
+                           np.ones((2, 1), bool))
+    assert float(out["stop/calls"]) == 0 and float(out["stop/precision"]) == 0.0
+    assert float(out["stop/near"]) == 0 and float(out["stop/recall"]) == 0.0
+    assert float(out["stop/stops"]) == 0 and float(out["stop/distance_p50"]) == 0.0
+    assert float(out["stop/p_stop_gt_2m"]) == pytest.approx(0.3)
+    with pytest.raises(ValueError, match=r"four \(T, B\) arrays"):
+        stop_diagnostics(np.zeros((2, 1)), np.zeros((2, 2), bool), np.zeros((2, 1)), 1.0, np.ones((2, 1), bool))
+
+
+def test_per_action_accuracy_by_hand():
+    # labels and argmaxes over 5 steps (the last invalid): STOP 2 of 2, forward 1 of 2, left 0 of 1
+    labels = np.array([[0, 0, 1], [1, 2, 3]])
+    argmax = np.array([[0, 0, 1], [3, 1, 0]])
+    valid = np.array([[True, True, True], [True, True, False]])
+    logits = np.eye(4)[argmax] * 5.0
+    for backend in (np.asarray, jnp.asarray):
+        out = per_action_accuracy(backend(logits), backend(labels), backend(valid))
+        assert {k: float(v) for k, v in out.items()} == pytest.approx(
+            {"acc/stop": 1.0, "acc/forward": 0.5, "acc/left": 0.0, "acc/right": 0.0})
+    with pytest.raises(ValueError, match="logits"):
+        per_action_accuracy(np.zeros((2, 3, 5)), labels, valid)
 
 
 def test_summarise_normal_interval_by_hand():
