@@ -14,7 +14,7 @@ timed first; null without it).  Lines:
                   1-goal hard episodes, one panorama + goal image per env); its `cost_vs_fast`
                   is the fast line's rate over its own (target on an H100: at most 1.3)
 
-Smoke test on CPU:  python tools/bench_env.py --batch 8 --height 8 --width 32 --steps 2
+Smoke test on CPU:  python -m tools.bench_env --batch 8 --height 8 --width 32 --steps 2
 
 Measured on one H100 (batch 4096, 64×252, 64 boxes, generated houses, fast variant "unrolled",
 motion.move with 2 substeps): fast 12.8–14.3 ms a step = 286k–320k env-steps/s (two runs);
@@ -28,7 +28,6 @@ import argparse
 import functools
 import json
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +36,7 @@ import numpy as np
 from memonav_jax.env import mjx_model, motion, render
 from memonav_jax.env.scenes import simple
 from memonav_jax.env.scenes.scene import GRID_CELL, scene_at, stack_scenes
+from tools.timing import best_seconds_per_step
 
 MUJOCO_DEFAULT_PHYSICS = mjx_model.PhysicsOptions(timestep=0.002, iterations=100, ls_iterations=50, margin=0.0)
 
@@ -158,16 +158,8 @@ def time_step(step, scenes, models, poses, steps: int, repeats: int) -> float:
     """Best seconds per step over `repeats` runs of `steps` steps (after one compile/warm-up step)."""
     # committed inputs, like the step's outputs: mixing uncommitted and committed arrays recompiles
     scenes, models, poses, key = jax.device_put((scenes, models, poses, jax.random.PRNGKey(0)), jax.devices()[0])
-    poses, key, obs = step(scenes, models, poses, key)
-    jax.block_until_ready(obs)
-    best = np.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(steps):
-            poses, key, obs = step(scenes, models, poses, key)
-        jax.block_until_ready((poses, obs))
-        best = min(best, (time.perf_counter() - start) / steps)
-    return best
+    advance = lambda carry: step(scenes, models, carry[0], carry[1])
+    return best_seconds_per_step(advance, (poses, key, None), steps, repeats)
 
 
 def env_batch(args, physics):
@@ -249,16 +241,7 @@ def full_env_seconds(args) -> float:
         return step(params, state, jax.random.randint(sub, (args.batch,), 0, 4)), key
 
     state, key = reset(params, jax.random.split(jax.random.PRNGKey(0), args.batch)), jax.random.PRNGKey(1)
-    state, key = advance(state, key)
-    jax.block_until_ready(state.obs)
-    best = np.inf
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        for _ in range(args.steps):
-            state, key = advance(state, key)
-        jax.block_until_ready(state.obs)
-        best = min(best, (time.perf_counter() - start) / args.steps)
-    return best
+    return best_seconds_per_step(lambda carry: advance(*carry), (state, key), args.steps, args.repeats)
 
 
 def report(result: dict, log_path: str) -> None:

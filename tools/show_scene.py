@@ -1,7 +1,12 @@
-"""Draws one procedural house: a top-down map with a pose, and the RGB-D panorama at that pose.
+"""Draws one procedural house or MJCF scene: a top-down map with a pose, and the RGB-D panorama at that pose.
 
-    python tools/show_scene.py --scene-id 12 --out house12.png
-    python tools/show_scene.py --scene-id 3 --split val --pose 2.5 3.0 1.57 --out val3.png
+    python -m tools.show_scene --scene-id 12 --out house12.png
+    python -m tools.show_scene --scene-id 3 --split val --pose 2.5 3.0 1.57 --out val3.png
+
+A user's MJCF scene (converted as for training, env/scenes/mjcf.py; the pose is in the
+converted scene's frame, shifted by the offset the title gives):
+
+    python -m tools.show_scene --scenes my_scene.xml --out mine.png
 
 Without --split, --scene-id is the global scene id; with --split it is the index of the scene
 within that split (``scenes.scene_ids(split, N + 1)[N]``).  The default pose is a random free
@@ -21,6 +26,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
+from memonav_jax.cli import entry_point, refusing  # noqa: E402
 from memonav_jax.env import scenes  # noqa: E402
 from memonav_jax.env.scenes.occupancy import AGENT_HEIGHT  # noqa: E402
 from memonav_jax.env.scenes.scene import FIRST_OBJECT_SLOT, GRID_CELL, GRID_SIZE, Scene  # noqa: E402
@@ -28,8 +34,11 @@ from memonav_jax.env.scenes.scene import FIRST_OBJECT_SLOT, GRID_CELL, GRID_SIZE
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scene-id", type=int, required=True,
+    parser.add_argument("--scene-id", type=int, default=None,
                         help="global scene id, or the index within --split when that is given")
+    parser.add_argument("--scenes", metavar="FILE.xml", default=None, help="draw this MJCF scene instead of a house")
+    parser.add_argument("--start", type=float, nargs=2, metavar=("X", "Y"), default=None,
+                        help="with --scenes: a point of the region to navigate (the file's coordinates)")
     parser.add_argument("--split", choices=scenes.SPLITS, default=None)
     parser.add_argument("--pose", type=float, nargs=3, metavar=("X", "Y", "YAW"), default=None,
                         help="agent pose: metres, metres, radians (default: a random free cell)")
@@ -37,8 +46,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="seed of the default pose")
     parser.add_argument("--out", required=True, help="output PNG path")
     args = parser.parse_args(argv)
-    if args.scene_id < 0:
+    if (args.scene_id is None) == (args.scenes is None):
+        parser.error("give --scene-id N (a procedural house) or --scenes FILE.xml (an MJCF scene)")
+    if args.scene_id is not None and args.scene_id < 0:
         parser.error(f"--scene-id must be >= 0, got {args.scene_id}")
+    if args.start is not None and args.scenes is None:
+        parser.error("--start is read only with --scenes")
     return args
 
 
@@ -120,12 +133,25 @@ def figure(scene: Scene, pose, title: str):
     return fig
 
 
+def scene_and_name(args) -> tuple[Scene, str]:
+    """The scene to draw and the start of its title."""
+    if args.scenes is not None:
+        from memonav_jax.env.scenes.mjcf import load_mjcf_scene
+
+        loaded = load_mjcf_scene(args.scenes, args.num_boxes, start=args.start)
+        shift = ", ".join(f"{v:+.2f}" for v in loaded.offset)
+        return loaded.scene, f"{args.scenes} (shifted by {shift} m)"
+    scene_id = global_scene_id(args.scene_id, args.split)
+    return scenes.generate_scene(scene_id, args.num_boxes), f"scene {scene_id} ({scenes.split_of(scene_id)})"
+
+
+@entry_point
 def main(argv=None) -> int:
     args = parse_args(argv)
-    scene_id = global_scene_id(args.scene_id, args.split)
-    scene = scenes.generate_scene(scene_id, args.num_boxes)
-    pose = np.asarray(args.pose, np.float32) if args.pose is not None else default_pose(scene, args.seed)
-    title = (f"scene {scene_id} ({scenes.split_of(scene_id)}), {int(scene.box_valid.sum())} boxes, "
+    with refusing(ValueError, FileNotFoundError):  # MJCFSceneError is a ValueError
+        scene, name = scene_and_name(args)
+        pose = np.asarray(args.pose, np.float32) if args.pose is not None else default_pose(scene, args.seed)
+    title = (f"{name}, {int(scene.box_valid.sum())} boxes, "
              f"pose ({pose[0]:.2f}, {pose[1]:.2f}, {np.degrees(pose[2]):.0f}°)")
     fig = figure(scene, pose, title)
     fig.savefig(args.out, dpi=110, bbox_inches="tight")

@@ -58,14 +58,14 @@ def plan_lines(cfg: Config, run_dir: Path, devices: list, lengths: dict[str, int
                resume_meta: dict | None = None) -> list[str]:
     """The start-up plan: devices, run dir, stages with lengths, and what to expect of the duration."""
     kinds = sorted({d.platform for d in devices})
-    lines = [f"devices: {len(devices)} × {', '.join(kinds)} ({', '.join(str(d) for d in devices[:4])}"
-             f"{', …' if len(devices) > 4 else ''})",
+    shown = ", ".join(str(d) for d in devices[:4]) + (", …" if len(devices) > 4 else "")
+    limit = f" (run.time_limit_s stops the job after {cfg.run.time_limit_s:g} s)" if cfg.run.time_limit_s > 0 else ""
+    lines = [f"devices: {len(devices)} × {', '.join(kinds)} ({shown})",
              f"run dir: {Path(run_dir).absolute()}",
              "stages:" + ("" if resume_meta is None else "  (resuming from the latest checkpoint)"),
              *stage_lines(cfg, lengths, resume_meta),
-             f"duration: each stage's first update compiles it; the progress bars then show the time per update "
-             "and the time left" + (f" (run.time_limit_s stops the job after {cfg.run.time_limit_s:g} s)"
-                                    if cfg.run.time_limit_s > 0 else "")]
+             ("duration: each stage's first update compiles it; the progress bars then show the time per update "
+              f"and the time left{limit}")]
     if kinds == ["cpu"]:
         warning = cpu_warning(cfg, lengths)
         if warning:

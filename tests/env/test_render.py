@@ -265,10 +265,9 @@ def test_fast_matches_mjx_on_generated_houses(template):
 
 
 def load_bench():
-    spec = importlib.util.spec_from_file_location("bench_env", ROOT / "tools" / "bench_env.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    return bench
+    from tools import bench_env
+
+    return bench_env
 
 
 def test_bench_env_smoke(capsys, monkeypatch):

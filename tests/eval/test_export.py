@@ -43,6 +43,7 @@ def observations(cfg, batch, seed):
     return {"rgb": rgb(), "depth": depth(), "goal_rgb": rgb(), "goal_depth": depth()}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("batch", [1, 7])
 def test_exported_step_equals_the_live_model(trained, batch):
     cfg, actor, variables, loc, out = trained
@@ -63,6 +64,7 @@ def test_exported_step_equals_the_live_model(trained, batch):
         state_exp = dict(state_exp, prev_action=action)
 
 
+@pytest.mark.slow
 def test_manifest_describes_the_export(trained):
     _, _, _, _, out = trained
     manifest = json.loads((out / "manifest.json").read_text())
@@ -71,6 +73,7 @@ def test_manifest_describes_the_export(trained):
     assert set(manifest["sha256"]) == {"policy_step.stablehlo", "params.npz", "initial_state.npz"}
 
 
+@pytest.mark.slow
 def test_altered_or_missing_artefacts_are_refused(trained, tmp_path):
     import shutil
 

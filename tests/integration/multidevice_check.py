@@ -1,15 +1,13 @@
 """Run in a subprocess with 4 host devices: BC, PPO and evaluation on 4 devices equal 1 device.
 
-    XLA_FLAGS=--xla_force_host_platform_device_count=4 python tests/integration/multidevice_check.py
+    XLA_FLAGS=--xla_force_host_platform_device_count=4 python -m tests.integration.multidevice_check
 Prints one JSON line {"bc": max |Δparam|, "ppo": ..., "evaluate_pool": max |Δmeasure|}.
 """
 
 import json
 import os
-import sys
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

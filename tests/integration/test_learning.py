@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import jax
+import pytest
 
 from memonav_jax import world
 from memonav_jax.acting.actor import Actor
@@ -11,6 +12,8 @@ from memonav_jax.train import bc
 from memonav_jax.train import job as job_lib
 from memonav_jax.train.state import new_train_state
 from tests.helpers import tiny_config
+
+pytestmark = pytest.mark.slow
 
 UPDATES = 600
 

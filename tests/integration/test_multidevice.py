@@ -14,10 +14,11 @@ from memonav_jax import parallel
 ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow
 def test_four_devices_equal_one():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
                JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir or "")
-    out = subprocess.run([sys.executable, str(ROOT / "tests" / "integration" / "multidevice_check.py")], cwd=ROOT, env=env,
+    out = subprocess.run([sys.executable, "-m", "tests.integration.multidevice_check"], cwd=ROOT, env=env,
                          capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
     diffs = json.loads(out.stdout.strip().splitlines()[-1])

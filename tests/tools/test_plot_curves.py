@@ -3,15 +3,11 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
-
-import plot_curves  # noqa: E402
-
-from memonav_jax.configlib import save_yaml as save_config  # noqa: E402
-from tests.helpers import tiny_config  # noqa: E402
+from memonav_jax.configlib import save_yaml as save_config
+from tests.helpers import tiny_config
+from tools import plot_curves
 
 
 def _write_run(tmp_path: Path) -> tuple[Path, Path]:

@@ -2,66 +2,19 @@
 (untrained quick.yaml-sized policy saved as a checkpoint, no training), their error paths, and
 their small helpers."""
 
-import importlib.util
 import json
 import pathlib
 
-import jax
-import jax.numpy as jnp
-import numpy as np
 import pytest
 from PIL import Image
 
-from memonav_jax import configlib, world
-from memonav_jax.acting.actor import Actor
-from memonav_jax.checkpoint import Checkpointer
-from memonav_jax.config import load_config
-from memonav_jax.env import episodes, scenes
-from memonav_jax.train import job
-
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-MAX_STEPS = 16
-NUM_BOXES = 16
-CONFIG = [f"env.max_steps={MAX_STEPS}", f"scenes.num_boxes={NUM_BOXES}", "agent.similarity_threshold=0.99",
-          "agent.vis_blocks=[1, 1, 1, 1]", "agent.graph_layers=1"]
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def load_tool(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "tools" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-plot_episode = load_tool("plot_episode")
-sweep_forgetting = load_tool("sweep_forgetting")
-
-
-def walking_policy(cfg, actor):
-    """Untrained variables whose STOP logit is pushed down, so every episode runs to max_steps."""
-    # jitted init with an rbg key compiles in a third of the time of eager / threefry init
-    variables = jax.jit(job.fresh_policy, static_argnums=0)(cfg, jax.random.key(0, impl="rbg"))
-    loc_variables = jax.jit(lambda k: job.fresh_loc(actor, cfg, k))(jax.random.key(1, impl="rbg"))
-    params = jax.tree_util.tree_map(lambda x: x, variables["params"])
-    params["actor"]["bias"] = jnp.array([-30.0, 0.0, 0.0, 0.0], jnp.float32)
-    return {**variables, "params": params}, loc_variables
+from tests.fake_run import MAX_STEPS, PNG_MAGIC, write_fake_run
+from tools import plot_episode, sweep_forgetting
 
 
 @pytest.fixture(scope="module")
 def fake_run(tmp_path_factory):
-    """(run directory with one BC checkpoint, a 2-episode 1goal_easy dataset file on a procedural house)."""
-    root = tmp_path_factory.mktemp("fake_run")
-    cfg = load_config(str(ROOT / "configs" / "quick.yaml"), CONFIG)
-    actor = Actor(world.make_env(cfg), cfg.agent)
-    variables, loc_variables = walking_policy(cfg, actor)
-    meta = {"stage": "bc", "stage_update": 1, "completed": True, "config": configlib.to_dict(cfg)}
-    Checkpointer(root / "run" / "checkpoints").save(1, {"update": np.int32(1)}, meta,
-                                                    policy={"variables": variables, "loc_variables": loc_variables})
-    house = scenes.generate_scene(int(scenes.scene_ids("val", 1)[0]), NUM_BOXES)
-    dataset = episodes.make_dataset([house], "1goal_easy", 2, seed=0, split="val", num_boxes=NUM_BOXES)
-    episodes.save_dataset(dataset, str(root / "val_easy.json"))
-    return root / "run", root / "val_easy.json"
+    return write_fake_run(tmp_path_factory.mktemp("fake_run"))
 
 
 def assert_png(path: pathlib.Path) -> None:
@@ -72,6 +25,7 @@ def assert_png(path: pathlib.Path) -> None:
 # ----------------------------------------------------------------------------- plot_episode
 
 
+@pytest.mark.slow
 def test_plot_episode_writes_pictures_and_animation(fake_run, tmp_path, capsys):
     run, _ = fake_run
     out = tmp_path / "pics"
@@ -97,6 +51,7 @@ def test_plot_episode_rejects_a_missing_checkpoint(tmp_path, capsys):
     assert rc == 2 and "does not exist" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_plot_episode_rejects_bad_ids_and_files(fake_run, tmp_path, capsys):
     run, dataset = fake_run
     rc = plot_episode.main(["--checkpoint", str(run), "--episodes", str(dataset), "--ids", "0", "7",
@@ -126,6 +81,7 @@ def test_resolve_steps_and_check_ids():
 # ----------------------------------------------------------------------------- sweep_forgetting
 
 
+@pytest.mark.slow
 def test_sweep_writes_json_table_and_figure(fake_run, tmp_path, capsys):
     run, dataset = fake_run
     out = tmp_path / "sweep"
@@ -145,6 +101,7 @@ def test_sweep_writes_json_table_and_figure(fake_run, tmp_path, capsys):
     assert_png(out / "sweep.png")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fraction, forgetting", [(0.0, False), (0.4, True)])
 def test_sweep_switches_forgetting_per_fraction(fake_run, fraction, forgetting):
     from memonav_jax.acting.restore import load_policy
@@ -154,6 +111,7 @@ def test_sweep_switches_forgetting_per_fraction(fake_run, fraction, forgetting):
     assert not forgetting or cfg.agent.forget_fraction == fraction
 
 
+@pytest.mark.slow
 def test_sweep_rejects_bad_arguments(fake_run, tmp_path, capsys):
     run, dataset = fake_run
     rc = sweep_forgetting.main(["--checkpoint", str(run), "--episodes", str(tmp_path / "no.json"),
@@ -176,40 +134,3 @@ def test_sweep_table_and_json_helpers():
     lines = sweep_forgetting.markdown(datasets, [0.0, 0.2]).splitlines()
     assert lines[2] == "| 0 | 50.0 ± 10.0 | 25.0 |" and lines[3] == "| 0.2 | 25.0 ± 5.0 | 12.5 |"
     assert sweep_forgetting.json_ready({"x": [float("nan"), 1.0], "y": float("inf")}) == {"x": [None, 1.0], "y": None}
-
-
-# ----------------------------------------------------------------------------- evaluate CLI
-
-
-def test_evaluate_cli_writes_metrics_and_table_reproducibly(fake_run, tmp_path, capsys):
-    from memonav_jax.evaluate.cli import main as evaluate_main
-
-    run, dataset = fake_run
-    outs = [tmp_path / "a.json", tmp_path / "b.json"]
-    for out in outs:
-        assert evaluate_main(["--checkpoint", str(run), "--episodes", str(dataset), "--noise", "--forget", "0.5",
-                              "--out", str(out)]) == 0
-    table = capsys.readouterr().out
-    assert "| val_easy | 2 |" in table and "SPL / PPL" in table
-    first, second = (json.loads(p.read_text()) for p in outs)
-    summary = first["datasets"]["val_easy"]["summary"]
-    assert {"sr", "spl", "pr", "ppl", "reference_ppl", "sr_lo", "sr_hi", "steps", "nodes", "forgotten_nodes"} <= set(summary)
-    assert len(first["datasets"]["val_easy"]["episodes"]) == 2
-    assert summary["steps"] == MAX_STEPS  # the walking policy never stops
-    assert first["datasets"] == second["datasets"]
-
-
-def test_evaluate_cli_refuses_bad_episode_files(fake_run, tmp_path, capsys):
-    from memonav_jax.evaluate.cli import main as evaluate_main
-
-    run, dataset = fake_run
-    assert evaluate_main(["--checkpoint", str(run), "--episodes", str(tmp_path / "none.json"), "--out",
-                          str(tmp_path / "o.json")]) == 2
-    assert "does not exist" in capsys.readouterr().err
-    data = json.loads(dataset.read_text())
-    data["episodes"][0]["goals"][0][:2] = [0.05, 0.05]  # in the outer wall: inside an obstacle
-    bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps(data))
-    assert evaluate_main(["--checkpoint", str(run), "--episodes", str(bad), "--out", str(tmp_path / "o.json")]) == 2
-    err = capsys.readouterr().err
-    assert "error:" in err and str(data["episodes"][0]["episode_id"]) in err

@@ -45,6 +45,7 @@ def test_each_stage_validates_at_its_end_unless_eval_every_is_zero(uninterrupted
     assert lines and not any("eval/success" in x for x in lines)
 
 
+@pytest.mark.slow
 def test_resume_gives_identical_parameters(uninterrupted, tmp_path):
     _, variables, _ = uninterrupted
     cfg = tiny_config(STAGES)
@@ -54,6 +55,7 @@ def test_resume_gives_identical_parameters(uninterrupted, tmp_path):
     assert_trees_equal(resumed, variables)
 
 
+@pytest.mark.slow
 def test_resume_logs_each_step_once(tmp_path):
     cfg = tiny_config(STAGES, "run.checkpoint_every=2")
     assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=3) is None  # step 3 logged, not saved
@@ -69,6 +71,7 @@ def test_resume_with_another_config_is_refused(uninterrupted):
         job_lib.Job(tiny_config(STAGES, "ppo.lr=1e-3"), run_dir, resume=True, tensorboard=False)
 
 
+@pytest.mark.slow
 def test_time_limit_checkpoints_and_stops_then_resume_is_identical(uninterrupted, tmp_path):
     _, variables, _ = uninterrupted
     assert job_lib.run(tiny_config(STAGES, "run.time_limit_s=1e-6", "run.checkpoint_every=100"), tmp_path, tensorboard=False) is None
@@ -78,6 +81,7 @@ def test_time_limit_checkpoints_and_stops_then_resume_is_identical(uninterrupted
     assert_trees_equal(resumed, variables)
 
 
+@pytest.mark.slow
 def test_resume_may_lengthen_the_current_and_later_stages(tmp_path):
     cfg = tiny_config(STAGES)
     assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=1) is None  # stops inside BC
@@ -102,6 +106,7 @@ def test_a_fresh_run_never_overwrites_an_existing_run(uninterrupted):
         job_lib.Job(tiny_config(STAGES), run_dir, tensorboard=False)
 
 
+@pytest.mark.slow
 def test_cli_stops_at_its_time_limit_and_resumes_with_the_runs_own_config(tmp_path, capsys):
     tiny = [f"--run-dir={tmp_path}", "--no-tensorboard", "--config", "configs/quick.yaml", *TINY, "run.stages=[bc]"]
     assert train_main(tiny + ["run.time_limit_s=1e-6"]) == 0

@@ -1,0 +1,46 @@
+"""The evaluate CLI end to end on a tiny fake run directory: metrics JSON and table, reproducible;
+bad episode files refused."""
+
+import json
+
+import pytest
+
+from memonav_jax.evaluate.cli import main as evaluate_main
+from tests.fake_run import MAX_STEPS, write_fake_run
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def fake_run(tmp_path_factory):
+    return write_fake_run(tmp_path_factory.mktemp("fake_run"))
+
+
+def test_evaluate_cli_writes_metrics_and_table_reproducibly(fake_run, tmp_path, capsys):
+    run, dataset = fake_run
+    outs = [tmp_path / "a.json", tmp_path / "b.json"]
+    for out in outs:
+        assert evaluate_main(["--checkpoint", str(run), "--episodes", str(dataset), "--noise", "--forget", "0.5",
+                              "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "| val_easy | 2 |" in table and "SPL / PPL" in table
+    first, second = (json.loads(p.read_text()) for p in outs)
+    summary = first["datasets"]["val_easy"]["summary"]
+    assert {"sr", "spl", "pr", "ppl", "reference_ppl", "sr_lo", "sr_hi", "steps", "nodes", "forgotten_nodes"} <= set(summary)
+    assert len(first["datasets"]["val_easy"]["episodes"]) == 2
+    assert summary["steps"] == MAX_STEPS  # the walking policy never stops
+    assert first["datasets"] == second["datasets"]
+
+
+def test_evaluate_cli_refuses_bad_episode_files(fake_run, tmp_path, capsys):
+    run, dataset = fake_run
+    assert evaluate_main(["--checkpoint", str(run), "--episodes", str(tmp_path / "none.json"), "--out",
+                          str(tmp_path / "o.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    data = json.loads(dataset.read_text())
+    data["episodes"][0]["goals"][0][:2] = [0.05, 0.05]  # in the outer wall: inside an obstacle
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(data))
+    assert evaluate_main(["--checkpoint", str(run), "--episodes", str(bad), "--out", str(tmp_path / "o.json")]) == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and str(data["episodes"][0]["episode_id"]) in err
