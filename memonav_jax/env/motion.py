@@ -17,9 +17,12 @@ private, per-call edit of the scene model; the renderer's model is untouched):
 * Only the nearest boxes.  The physics holds the `MotionConfig.nearest_boxes` obstacle prisms
   nearest to the agent at the start of the move (a small template of that many box slots), so
   collision cost does not grow with the scene's box count; all of them with None.
-* A contact skin one substep thick.  MJX's box colliders report contacts only while shapes
-  overlap (geom margins are ignored), so the sphere is inflated by `contact_skin`, a little
-  more than one substep's displacement: contacts appear before the true disc can touch.
+* A contact skin at least one substep thick.  MJX's box colliders report contacts only while
+  shapes overlap (geom margins are ignored), so the sphere is inflated by `contact_skin`
+  (`occupancy.CONTACT_SKIN`, 9.75 cm), at least one substep's displacement plus 5 mm: contacts
+  appear before the true disc can touch.  The occupancy grid uses the same inflated radius
+  (`occupancy.NAVIGATION_RADIUS`), so a gap the grid calls free is one the sphere fits through;
+  a narrower gap would put both sides inside the skin and wedge the agent.
 * Velocity-level contacts.  Direct solver parameters make an active contact, within one
   substep, cancel all but `contact_leak` of the approach velocity and push the sphere out of
   the skin by `contact_restoring` of its overlap; the damping is calibrated for MJX's soft
@@ -30,9 +33,9 @@ private, per-call edit of the scene model; the renderer's model is untouched):
   would switch on and off.  The commanded velocity is set again at every substep.
 
 So a move is exact while no obstacle comes within the skin; the disc never comes closer than
-``contact_skin - substep`` (5 mm) to an obstacle; an agent walking into a wall stops between
-5 mm and the skin short of it, and while held there settles ``leak / restoring`` of a substep
-inside the skin (about 7 cm from the wall with the defaults).
+``contact_skin - substep`` (at least 5 mm) to an obstacle; an agent walking into a wall stops
+between that and the skin short of it, and while held there settles ``leak / restoring`` of a
+substep inside the skin (about 8 cm from the wall with the defaults).
 
 Actuation noise (``MotionConfig.noise``) is Gaussian: a simplification of the reference's
 Gaussian-mixture models (REFERENCE.md §2), with their means and standard deviations.
@@ -51,7 +54,7 @@ import numpy as np
 
 from memonav_jax.env import mjx_model
 from memonav_jax.env.mjx_import import mjx
-from memonav_jax.env.scenes.occupancy import AGENT_HEIGHT, AGENT_RADIUS
+from memonav_jax.env.scenes.occupancy import AGENT_HEIGHT, AGENT_RADIUS, CONTACT_SKIN
 from memonav_jax.env.scenes.scene import FIRST_OBJECT_SLOT, PARKED_Z, Scene
 
 STOP, FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
@@ -66,9 +69,9 @@ class MotionConfig:
     """Settings of the discrete actions.
 
     forward_m / turn_deg: nominal forward step (metres) and turn (degrees), used without noise.
-    substeps: physics steps per forward action.  The contact skin (`contact_skin`), and so how
-      far short of a wall a head-on move may stop, is one substep's displacement plus 5 mm;
-      each substep costs one `mjx.step`.
+    substeps: physics steps per forward action; each costs one `mjx.step`.  One substep's
+      displacement (noise included) plus 5 mm must fit in the fixed contact skin
+      (`occupancy.CONTACT_SKIN`), which the occupancy grid also uses.
     contact_impedance: constant solver impedance ``d`` of agent–obstacle contacts, in (0, 1);
       the closer to 1 the less a narrow wedge of two contacts lets the agent creep in, but
       above ~0.999 float32 solves lose accuracy (the contact gets too stiff).
@@ -117,6 +120,11 @@ class MotionConfig:
         _require(0 <= self.contact_leak < 1, f"contact_leak must be in [0, 1), got {self.contact_leak}")
         _require(self.nearest_boxes is None or (isinstance(self.nearest_boxes, int) and self.nearest_boxes >= 1),
                  f"nearest_boxes must be None (all boxes) or an int >= 1, got {self.nearest_boxes!r}")
+        substep = self.largest_step_m() / self.substeps
+        _require(substep + SKIN_SLACK_M <= CONTACT_SKIN,
+                 f"one substep moves the agent {substep:.3f} m, more than the contact skin "
+                 f"({CONTACT_SKIN} m, occupancy.CONTACT_SKIN) less {SKIN_SLACK_M} m allows; raise substeps to at "
+                 f"least {math.ceil(self.largest_step_m() / (CONTACT_SKIN - SKIN_SLACK_M))} or shorten the step")
         stds = {k: v for k, v in dataclasses.asdict(self).items() if k.endswith("_std_m") or k.endswith("_std_deg")}
         for name, value in stds.items():
             _require(value >= 0, f"{name} must be >= 0, got {value}")
@@ -275,8 +283,10 @@ def _agent_body(model: mjx.Model) -> int:
 
 
 def contact_skin(cfg: MotionConfig) -> float:
-    """Metres by which the agent's collision sphere is inflated: one substep plus SKIN_SLACK_M."""
-    return cfg.largest_step_m() / cfg.substeps + SKIN_SLACK_M
+    """Metres by which the agent's collision sphere is inflated: `occupancy.CONTACT_SKIN`, the
+    clearance the occupancy grid adds to the agent's radius (`cfg` is validated to fit in it)."""
+    del cfg
+    return CONTACT_SKIN
 
 
 def physics_model(model: mjx.Model, pose: jax.Array, cfg: MotionConfig) -> mjx.Model:

@@ -1,133 +1,269 @@
-"""A user's own MJCF scene: load it, add our agent, and compute its navigable grid.
+"""A user's own MJCF scene turned into the box `Scene` used everywhere (renderer, physics, episodes).
 
-The scene must stand on the floor z = 0 and lie within ``[0, 16] × [0, 16]`` metres (the grid
-of `scene.GRID_SIZE` cells of `scene.GRID_CELL` m; cell (i, j) has its centre at
-``((i + 0.5) * GRID_CELL, (j + 0.5) * GRID_CELL)``).  `load_mjcf_scene` adds the agent of
-`mjx_model` (capsule of radius 0.18 m, top at 0.88 m, planar joints "x", "y", "yaw") and, if the
-model has no material, one material (`mjx.ray` in mujoco-mjx 3.17 fails without one).
+`load_mjcf_scene(path, num_boxes)` reads the file with MuJoCo, places every geom in the world
+(nested bodies and frames included) and converts it:
 
-Occupancy is found by collision checks on the CPU model: the agent is put at each cell centre
-and a cell is blocked when any contact of the agent has ``dist < 0``.  For these checks the
-capsule is lifted by `FLOOR_CLEARANCE`, so resting on the floor (a plane or a box whose top is
-z = 0) is not a contact.  The navigable region is the largest 4-connected unblocked component
-that does not touch the grid border (the inside of the user's walls); if every component
-touches the border (an open scene), the largest of all.
+* ``box``: a box; a yaw-only rotation is kept, a tilted box is replaced by its axis-aligned
+  bounding box (warning `MJCFApproximationWarning`, the geom named).
+* ``plane``: the floor.  A plane must be horizontal; the highest horizontal plane under the
+  scene is the floor height (without a plane the lowest geom bottom is).
+* ``sphere``, ``capsule``, ``cylinder``, ``ellipsoid``, ``mesh``: the bounding box of the geom
+  (yaw kept when the geom is rotated about z only), with a `MJCFApproximationWarning` naming it.
+  Height fields and other types are refused.
+* Geoms that collide with nothing (``contype = conaffinity = 0``, pure decoration) are left out.
+
+The ceiling is at the top of the highest geom, at least `scene.WALL_HEIGHT` above the floor.
+
+Placement: the scene is moved so its floor is z = 0 and its footprint (the xy bounding box of
+its geoms, planes excluded) starts `MARGIN` metres from the origin; the `Scene`'s extent is the
+footprint plus `MARGIN` on every side, so the outside of the user's walls is a ring of free
+space that touches the extent's edge.  A footprint wider than ``GRID_SIZE * GRID_CELL - 2 *
+MARGIN`` (15 m) is refused with its bounds named.  `MJCFScene.offset` is the shift applied.
+
+Navigable region (one notion of passable: `occupancy.blocked_cells` with the physics'
+clearance): the free component holding ``start`` (a point in the file's own coordinates) when
+given, else the largest free component that does not touch the extent's edge (the inside of the
+user's walls).  No such component is an `MJCFSceneError` naming the scene: either no free cell
+at all, or only the outside (then give a start point).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import warnings
 from pathlib import Path
+from typing import Sequence
 
 import mujoco
 import numpy as np
 from scipy import ndimage
 
-from memonav_jax.env import mjx_model
-from memonav_jax.env.scenes.occupancy import AGENT_HEIGHT, AGENT_RADIUS, navigable_region
-from memonav_jax.env.scenes.scene import GRID_SIZE, cell_centers
+from memonav_jax.env.scenes.occupancy import NAVIGATION_RADIUS, blocked_cells, cell_of
+from memonav_jax.env.scenes.scene import (
+    DEFAULT_NUM_BOXES,
+    FIRST_OBJECT_SLOT,
+    GRID_CELL,
+    GRID_SIZE,
+    WALL_HEIGHT,
+    Scene,
+    empty_box_arrays,
+)
+from memonav_jax.env.scenes.simple import set_box, set_floor_and_ceiling
 
-FLOOR_CLEARANCE = 0.02  # metres the capsule is lifted during occupancy checks
-AGENT_MATERIAL = "memonav_surface"
-_AGENT_NAMES = (("body", mjx_model.AGENT_BODY), ("geom", mjx_model.AGENT_GEOM),
-                ("joint", "x"), ("joint", "y"), ("joint", "yaw"))
+MARGIN = 0.5  # metres of free space added around a user's footprint
+TILT_TOLERANCE = 1e-4  # |1 - R_zz| below which a rotation counts as yaw-only
+APPROXIMATED = {int(getattr(mujoco.mjtGeom, f"mjGEOM_{name.upper()}")): name
+                for name in ("sphere", "capsule", "cylinder", "ellipsoid", "mesh")}
 
 
-def _read_spec(path: Path) -> mujoco.MjSpec:
+class MJCFSceneError(ValueError):
+    """A user's MJCF scene that cannot be turned into a navigable `Scene`; the message says why."""
+
+
+class MJCFApproximationWarning(UserWarning):
+    """A geom of a user's MJCF scene was replaced by its bounding box."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MJCFBox:
+    """One box of a converted scene, in the file's own coordinates (metres, radians)."""
+
+    center: np.ndarray  # (3,)
+    half: np.ndarray  # (3,)
+    yaw: float
+    rgb: np.ndarray  # (3,)
+
+
+@dataclasses.dataclass(frozen=True)
+class MJCFScene:
+    """A converted scene: the `Scene`, the shift applied to the file's coordinates, the file's hash."""
+
+    scene: Scene
+    offset: np.ndarray  # (3,) metres added to the file's coordinates
+    sha256: str
+
+
+def file_sha256(path) -> str:
+    """Hex SHA-256 of a file's bytes (what an episode file records to recognise a scene file)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def scene_files(paths: Sequence[str]) -> list[Path]:
+    """The .xml files named by `paths` (files, or directories whose *.xml files are taken sorted)."""
+    files: list[Path] = []
+    for item in paths:
+        p = Path(item).expanduser()
+        if p.is_dir():
+            found = sorted(p.glob("*.xml"))
+            if not found:
+                raise MJCFSceneError(f"the scene directory {p} holds no .xml file")
+            files.extend(found)
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise MJCFSceneError(f"MJCF scene path not found: {p} (give .xml files or directories of them)")
+    if not files:
+        raise MJCFSceneError("no MJCF scene given: set scenes.paths to .xml files or directories")
+    return files
+
+
+def _compile(path: Path) -> mujoco.MjModel:
     if not path.is_file():
         raise FileNotFoundError(f"MJCF scene file not found: {path}")
     try:
-        return mujoco.MjSpec.from_file(str(path))
+        model = mujoco.MjModel.from_xml_path(str(path))
     except (ValueError, mujoco.FatalError) as err:
-        raise ValueError(f"could not parse the MJCF scene {path}: {err}") from err
+        raise MJCFSceneError(f"could not parse the MJCF scene {path}: {err}") from err
+    return model
 
 
-def _check_free_names(spec: mujoco.MjSpec, path: Path) -> None:
-    """The agent's names must not already be taken in the user's model."""
-    for kind, name in _AGENT_NAMES:
-        if getattr(spec, kind)(name) is not None:
-            raise ValueError(f"the MJCF scene {path} already has a {kind} named {name!r}, which the agent needs; "
-                             "rename it in the file")
+def _geom_name(model: mujoco.MjModel, g: int) -> str:
+    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g)
+    return repr(name) if name else f"#{g}"
 
 
-def add_agent_to_spec(spec: mujoco.MjSpec, agent_radius: float = AGENT_RADIUS,
-                      agent_height: float = AGENT_HEIGHT) -> None:
-    """Adds the agent (and a material when the spec has none) to a user's spec, in place."""
-    material = None
-    if len(spec.materials) == 0:
-        spec.add_material(name=AGENT_MATERIAL)
-        material = AGENT_MATERIAL
-    mjx_model.add_agent(spec.worldbody, agent_radius, agent_height, margin=0.0, material=material)
+def _rgb(model: mujoco.MjModel, g: int) -> np.ndarray:
+    mat = model.geom_matid[g]
+    rgba = model.mat_rgba[mat] if mat >= 0 else model.geom_rgba[g]
+    return np.clip(np.asarray(rgba[:3], np.float32), 0.0, 1.0)
 
 
-def load_mjcf_scene(path, agent_radius: float = AGENT_RADIUS, agent_height: float = AGENT_HEIGHT,
-                    grid_size: int = GRID_SIZE) -> tuple[mujoco.MjModel, np.ndarray]:
-    """The user's MJCF scene with our agent, and its navigable grid.
+def _as_box(model: mujoco.MjModel, data: mujoco.MjData, g: int, path: Path) -> MJCFBox:
+    """The box standing for geom `g` (warning when it is an approximation)."""
+    rot = data.geom_xmat[g].reshape(3, 3)
+    kind = int(model.geom_type[g])
+    if kind == mujoco.mjtGeom.mjGEOM_BOX:
+        local_center, half = np.zeros(3), np.asarray(model.geom_size[g], np.float64)
+    elif kind in APPROXIMATED:
+        local_center, half = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
+        warnings.warn(f"{path}: {APPROXIMATED[kind]} geom {_geom_name(model, g)} is approximated by its bounding box",
+                      MJCFApproximationWarning, stacklevel=3)
+    else:
+        raise MJCFSceneError(f"{path}: geom {_geom_name(model, g)} has type {mujoco.mjtGeom(kind).name}, which "
+                             "cannot be turned into boxes; use boxes (or planes for the floor)")
+    center = data.geom_xpos[g] + rot @ local_center
+    if abs(1.0 - rot[2, 2]) < TILT_TOLERANCE:
+        return MJCFBox(center, half.copy(), float(np.arctan2(rot[1, 0], rot[0, 0])), _rgb(model, g))
+    if kind == mujoco.mjtGeom.mjGEOM_BOX:
+        warnings.warn(f"{path}: box geom {_geom_name(model, g)} is tilted; it is replaced by its axis-aligned "
+                      "bounding box", MJCFApproximationWarning, stacklevel=3)
+    world_half = np.abs(rot) @ half
+    return MJCFBox(center, world_half, 0.0, _rgb(model, g))
 
-    Returns: (model: `mujoco.MjModel` with the agent body `mjx_model.AGENT_BODY`,
-      free: (grid_size, grid_size) bool agent-centre cells, one connected region).
-    Raises FileNotFoundError for a missing file, ValueError for one MuJoCo cannot load or that
-    already uses the agent's names.
+
+def _floor_height(model: mujoco.MjModel, data: mujoco.MjData, planes: list[int], path: Path) -> float | None:
+    heights = []
+    for g in planes:
+        normal = data.geom_xmat[g].reshape(3, 3)[:, 2]
+        if normal[2] < 1.0 - TILT_TOLERANCE:
+            raise MJCFSceneError(f"{path}: plane geom {_geom_name(model, g)} is not horizontal (normal "
+                                 f"{np.round(normal, 3).tolist()}); only a horizontal floor plane is supported")
+        heights.append(float(data.geom_xpos[g, 2]))
+    return max(heights) if heights else None
+
+
+def read_boxes(path) -> tuple[list[MJCFBox], float]:
+    """The obstacle boxes of an MJCF file (file coordinates) and its floor height (metres).
+
+    Raises FileNotFoundError for a missing file, `MJCFSceneError` for one MuJoCo cannot load,
+    a tilted plane, an unsupported geom type, or a scene without any geom besides planes.
     """
     path = Path(path).expanduser()
-    if agent_radius <= 0 or agent_height < 2 * agent_radius:
-        raise ValueError(f"need agent_radius > 0 and agent_height >= 2 * agent_radius, "
-                         f"got {agent_radius}, {agent_height}")
-    spec = _read_spec(path)
-    _check_free_names(spec, path)
-    add_agent_to_spec(spec, agent_radius, agent_height)
-    try:
-        model = spec.compile()
-    except ValueError as err:
-        raise ValueError(f"could not compile the MJCF scene {path} with the agent added: {err}") from err
-    return model, mjcf_free_grid(model, grid_size)
+    model = _compile(path)
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    collides = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
+    planes = [g for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE]
+    boxes = [_as_box(model, data, g, path) for g in range(model.ngeom)
+             if collides[g] and model.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE]
+    if not boxes:
+        raise MJCFSceneError(f"{path}: the scene has no geom besides planes; add walls and obstacles as boxes")
+    floor = _floor_height(model, data, planes, path)
+    if floor is None:
+        floor = min(float(b.center[2] - b.half[2]) for b in boxes)
+    return boxes, floor
 
 
-def blocked_by_collision(model: mujoco.MjModel, grid_size: int = GRID_SIZE) -> np.ndarray:
-    """(G, G) bool: cells where the agent (lifted by FLOOR_CLEARANCE) penetrates any geom.
-
-    `model` must hold the agent of `mjx_model.add_agent`; it is not modified.
-    """
-    m = model.__copy__()
-    body = mjx_model.agent_body_id(m)
-    geom = mjx_model.agent_geom_id(m)
-    m.body_pos[body, 2] += FLOOR_CLEARANCE
-    d = mujoco.MjData(m)
-    qx = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "x")]
-    qy = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "y")]
-    xs = cell_centers(grid_size)
-    blocked = np.zeros((grid_size, grid_size), bool)
-    for i, x in enumerate(xs):  # a host-side, once-per-scene scan: MuJoCo's CPU collision is per pose
-        for j, y in enumerate(xs):
-            d.qpos[qx], d.qpos[qy] = x, y
-            mujoco.mj_fwdPosition(m, d)
-            blocked[i, j] = _penetrates(d, geom)
-    return blocked
+def _footprint(boxes: list[MJCFBox]) -> tuple[np.ndarray, np.ndarray]:
+    """(2,) min and (2,) max corner of the xy bounding box of the boxes' yawed footprints."""
+    corners = []
+    for b in boxes:
+        c, s = np.cos(b.yaw), np.sin(b.yaw)
+        reach = np.array([abs(c) * b.half[0] + abs(s) * b.half[1], abs(s) * b.half[0] + abs(c) * b.half[1]])
+        corners += [b.center[:2] - reach, b.center[:2] + reach]
+    corners = np.array(corners)
+    return corners.min(axis=0), corners.max(axis=0)
 
 
-def _penetrates(d: mujoco.MjData, geom: int) -> bool:
-    if d.ncon == 0:
-        return False
-    con = d.contact  # the d.ncon active contacts
-    involved = (con.geom[:, 0] == geom) | (con.geom[:, 1] == geom)
-    return bool(np.any(involved & (con.dist < 0.0)))
+def _placement(boxes: list[MJCFBox], floor: float, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) offset into the working area and (2,) extent; MJCFSceneError if the scene is too wide."""
+    lo, hi = _footprint(boxes)
+    size = hi - lo
+    room = GRID_SIZE * GRID_CELL - 2 * MARGIN
+    if np.any(size > room):
+        raise MJCFSceneError(f"{path}: the scene spans x {lo[0]:.2f}..{hi[0]:.2f} m, y {lo[1]:.2f}..{hi[1]:.2f} m "
+                             f"({size[0]:.2f} × {size[1]:.2f} m); the working area holds at most {room:.1f} × "
+                             f"{room:.1f} m (16 m less a {MARGIN} m margin each side): crop or scale the scene")
+    offset = np.array([MARGIN - lo[0], MARGIN - lo[1], -floor])
+    return offset, (size + 2 * MARGIN).astype(np.float32)
 
 
-def enclosed_region(blocked: np.ndarray) -> np.ndarray:
-    """(G, G) bool: the largest unblocked 4-connected component not touching the grid border,
-    or the largest of all when every one touches it."""
+def _region(blocked: np.ndarray, extent: np.ndarray, start_cell, path: Path) -> np.ndarray:
+    """(G, G) bool navigable region: the component of `start_cell`, or the largest enclosed one."""
     labels, count = ndimage.label(~blocked)
     if count == 0:
-        return np.zeros_like(blocked)
-    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+        raise MJCFSceneError(f"{path}: no free cell: obstacles cover the whole floor for an agent of clearance "
+                             f"{NAVIGATION_RADIUS:.3f} m")
+    if start_cell is not None:
+        i, j = start_cell
+        inside = 0 <= i < blocked.shape[0] and 0 <= j < blocked.shape[1]
+        if not inside or labels[i, j] == 0:
+            raise MJCFSceneError(f"{path}: scenes.start lies in a blocked cell (within {NAVIGATION_RADIUS:.3f} m of "
+                                 "an obstacle, or off the scene); pick a point in open floor")
+        return labels == labels[i, j]
+    edge = _edge_cells(blocked.shape[0], extent)
     sizes = np.bincount(labels.ravel(), minlength=count + 1)
     sizes[0] = 0
-    inner = sizes.copy()
-    inner[border] = 0
-    if inner.max() == 0:
-        return navigable_region(blocked)
-    return labels == int(np.argmax(inner))
+    sizes[np.unique(labels[edge])] = 0
+    if sizes.max() == 0:
+        raise MJCFSceneError(f"{path}: no enclosed free region (the only free space is outside the scene's walls); "
+                             "close the walls or give scenes.start, a point in the file's coordinates")
+    return labels == int(np.argmax(sizes))
 
 
-def mjcf_free_grid(model: mujoco.MjModel, grid_size: int = GRID_SIZE) -> np.ndarray:
-    """(G, G) bool navigable agent-centre cells of a model holding our agent (see module doc)."""
-    return enclosed_region(blocked_by_collision(model, grid_size))
+def _edge_cells(grid_size: int, extent: np.ndarray) -> np.ndarray:
+    """(G, G) bool: cells within MARGIN of the extent's edge (the outside ring)."""
+    xs = (np.arange(grid_size) + 0.5) * GRID_CELL
+    gx, gy = np.meshgrid(xs, xs, indexing="ij")
+    inner = (gx > MARGIN) & (gy > MARGIN) & (gx < extent[0] - MARGIN) & (gy < extent[1] - MARGIN)
+    return ~inner
+
+
+def load_mjcf_scene(path, num_boxes: int = DEFAULT_NUM_BOXES, scene_id: int = 0,
+                    start: Sequence[float] | None = None) -> MJCFScene:
+    """A user's MJCF scene as a `Scene` of `num_boxes` slots (see the module doc).
+
+    start: optional (2,) point (file coordinates, metres) inside the region to navigate.
+    Returns `MJCFScene` (scene with free (G, G) bool, extent (2,), ...; offset (3,); sha256).
+    Raises FileNotFoundError, or `MJCFSceneError` naming the file: unreadable, unsupported geom,
+    too wide, more boxes than `num_boxes - 2`, or no navigable region.
+    """
+    path = Path(path).expanduser()
+    boxes, floor = read_boxes(path)
+    if len(boxes) > num_boxes - FIRST_OBJECT_SLOT:
+        raise MJCFSceneError(f"{path}: the scene has {len(boxes)} obstacle geoms but scenes.num_boxes = {num_boxes} "
+                             f"holds {num_boxes - FIRST_OBJECT_SLOT}; set scenes.num_boxes >= "
+                             f"{len(boxes) + FIRST_OBJECT_SLOT}")
+    offset, extent = _placement(boxes, floor, path)
+    arrays = empty_box_arrays(num_boxes)
+    tops = [float(b.center[2] + b.half[2] + offset[2]) for b in boxes]
+    height = max(WALL_HEIGHT, max(tops))
+    set_floor_and_ceiling(arrays, extent, height)
+    for slot, b in enumerate(boxes, start=FIRST_OBJECT_SLOT):
+        set_box(arrays, slot, b.center + offset, b.half, b.yaw, b.rgb)
+    blocked = blocked_cells(arrays["box_center"], arrays["box_half"], arrays["box_yaw"], arrays["box_valid"], extent)
+    start_cell = None if start is None else cell_of(np.asarray(start, np.float64)[:2] + offset[:2])
+    free = _region(blocked, extent, start_cell, path)
+    scene = Scene(**arrays, free=free, extent=extent, height=np.float32(height), scene_id=np.int32(scene_id))
+    return MJCFScene(scene, offset.astype(np.float32), file_sha256(path))

@@ -1,9 +1,20 @@
 """Occupancy of a box scene for the agent's centre, and its navigable connected region.
 
-A cell is blocked when a disc of the agent's radius at the cell centre overlaps the footprint of
-any valid box that rises into the agent's height band (floor and ceiling excluded).  The
-navigable region is the largest 4-connected component of unblocked cells inside the footprint;
-every other cell is marked not free, so every free cell is reachable from every other.
+One notion of passable: the grid, and with it the episode sampler and the shortest-path expert,
+use the clearance the physics really needs.  `motion.move` collides a sphere of the agent's
+radius plus `CONTACT_SKIN` (the skin that makes contacts appear before the true disc touches,
+since MJX's box colliders ignore margins), and two obstacles both inside the skin wedge it; the
+physics was kept and the grid follows it, because shrinking the skin would let the agent walk
+into walls.  A cell is blocked when a disc of `NAVIGATION_RADIUS` at its centre overlaps the
+footprint of any valid box that rises into the agent's height band (floor and ceiling
+excluded).  `NAVIGATION_RADIUS` is the skin sphere's radius less `WEDGE_SQUEEZE`, the overlap
+with both sides of a gap that the soft contacts still slide through from every approach: a
+head-on walk crosses a gap iff it is at least ``2 * NAVIGATION_RADIUS`` (0.538 m) wide
+(tests/env/test_passable.py checks this at 1 cm steps), so the grid calls a gap free exactly
+when the physics crosses it.
+
+The navigable region is the largest 4-connected component of unblocked cells inside the
+footprint; every other cell is marked not free, so every free cell is reachable from every other.
 """
 
 from __future__ import annotations
@@ -15,6 +26,9 @@ from memonav_jax.env.scenes.scene import FIRST_OBJECT_SLOT, GRID_CELL, GRID_SIZE
 
 AGENT_RADIUS = 0.18
 AGENT_HEIGHT = 0.88
+CONTACT_SKIN = 0.0949  # metres the physics inflates the agent's collision sphere by (motion.py)
+WEDGE_SQUEEZE = 0.006  # overlap with both sides of a gap that the physics still slides through
+NAVIGATION_RADIUS = AGENT_RADIUS + CONTACT_SKIN - WEDGE_SQUEEZE  # clearance of a free cell centre
 
 
 def blocked_cells(
@@ -23,7 +37,7 @@ def blocked_cells(
     box_yaw: np.ndarray,
     box_valid: np.ndarray,
     extent: np.ndarray,
-    radius: float = AGENT_RADIUS,
+    radius: float = NAVIGATION_RADIUS,
     agent_height: float = AGENT_HEIGHT,
     grid_size: int = GRID_SIZE,
 ) -> np.ndarray:

@@ -52,7 +52,7 @@ from memonav_jax.env.scenes.scene import (
 )
 from memonav_jax.env.scenes.simple import finish_scene, outer_wall_boxes, set_box, set_floor_and_ceiling
 
-GENERATOR_VERSION = 1  # bump whenever generated houses change, so stale caches are not used
+GENERATOR_VERSION = 2  # bump whenever generated houses change, so stale caches are not used
 SPLITS = ("train", "val", "test")
 SPLIT_PERIOD = 100
 SPLIT_RANGES = {"train": (0, 80), "val": (80, 90), "test": (90, 100)}  # id % SPLIT_PERIOD in [lo, hi)
