@@ -28,16 +28,27 @@ def _positive(section: str, obj, *names: str) -> None:
 @dataclasses.dataclass(frozen=True)
 class ScenesConfig:
     """Where scenes come from. `procedural`: generated houses by split; `room`: one walled room
-    (`room_size` metres square) for smoke tests and the trivial learning check."""
+    (`room_size` metres square) for smoke tests and the trivial learning check; `mjcf`: the
+    user's MJCF files in `paths` (.xml files or directories of them; every split uses all of
+    them), navigated in the region holding `start` (x, y in the files' coordinates) if given,
+    else in the largest region enclosed by their walls (env/scenes/mjcf.py)."""
 
-    source: Literal["procedural", "room"] = "procedural"
+    source: Literal["procedural", "room", "mjcf"] = "procedural"
     train_count: int = 200
     val_count: int = 20
     num_boxes: int = 64
     room_size: float = 4.0
+    paths: tuple[str, ...] = ()
+    start: tuple[float, float] | None = None
 
     def __post_init__(self):
         _positive("scenes", self, "train_count", "val_count", "num_boxes", "room_size")
+        if self.source == "mjcf" and not self.paths:
+            raise ValueError("scenes.source=mjcf needs scenes.paths: .xml files or directories, "
+                             "e.g. scenes.paths=[my_scenes/]")
+        if self.source != "mjcf" and (self.paths or self.start is not None):
+            raise ValueError(f"scenes.paths and scenes.start are read only with scenes.source=mjcf "
+                             f"(source is {self.source!r})")
 
 
 @dataclasses.dataclass(frozen=True)

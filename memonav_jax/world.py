@@ -17,6 +17,10 @@ def scene_bank(cfg: Config, split: str) -> Scene:
     sc = cfg.scenes
     if sc.source == "room":
         bank = stack_scenes([box_room((sc.room_size, sc.room_size), num_boxes=sc.num_boxes, scene_id=0)])
+    elif sc.source == "mjcf":
+        from memonav_jax.env.scenes.source import mjcf_scenes
+
+        bank = stack_scenes(mjcf_scenes(sc.paths, sc.num_boxes, sc.start)[0])
     else:
         from memonav_jax.env.scenes import procedural
 
@@ -40,24 +44,48 @@ def pool_seed(run_seed: int, round_index: int, purpose: int = 0) -> int:
     return int(np.random.SeedSequence([run_seed, purpose, round_index]).generate_state(1)[0])
 
 
-def dataset_params(env: NavEnv, path: str, num_boxes: int, limit: int | None = None):
-    """(episodes, env params) of a JSON episode dataset, its scenes generated (or read from cache).
+def dataset_env(env: NavEnv, path: str) -> NavEnv:
+    """The env for the scenes of dataset file `path`: `env` when its box count is the file's,
+    else an env of the same config with the file's box count (scenes come from the file)."""
+    from memonav_jax.env.episodes.dataset import dataset_num_boxes
 
-    Raises `episodes.EpisodeError` naming the bad episode when the file does not validate.
+    num_boxes = dataset_num_boxes(path)
+    return env if num_boxes == env.num_boxes else NavEnv(env.config, num_boxes)
+
+
+def dataset_actor(actor, path: str):
+    """`actor` (an `acting.actor.Actor`) with the env of dataset file `path` (`dataset_env`)."""
+    env = dataset_env(actor.env, path)
+    if env is actor.env:
+        return actor
+    from memonav_jax.acting.actor import Actor
+
+    return Actor(env, actor.cfg, actor.mesh)
+
+
+def dataset_params(env: NavEnv, path: str, limit: int | None = None):
+    """(episodes, env params) of a JSON episode dataset, its scenes rebuilt from the file's
+    "scenes" record (generated procedural houses, the room, or the MJCF files it names).
+
+    `env` must have the file's box count (`dataset_env`).  Raises `episodes.EpisodeError` naming
+    the bad episode when the file does not validate, or saying why its scenes cannot be rebuilt.
     """
-    from memonav_jax.env.scenes import procedural
+    from memonav_jax.env.episodes.dataset import dataset_scene_lookup
 
+    lookup = dataset_scene_lookup(path)
     cache: dict[int, Scene] = {}
 
-    def lookup(scene_id: int):
-        if scene_id < 0:
-            return None
-        if scene_id not in cache:
-            cache[scene_id] = procedural.generate_scene(scene_id, num_boxes)
-        return cache[scene_id]
+    def remember(scene_id: int):
+        scene = lookup(scene_id)
+        if scene is not None:
+            cache[scene_id] = scene
+        return scene
 
-    eps = episodes.load_dataset(path, lookup)[:limit]
+    eps = episodes.load_dataset(path, remember)[:limit]
     ids = sorted({e.scene_id for e in eps})
     bank = jax.tree_util.tree_map(np.asarray, stack_scenes([cache[i] for i in ids]))
+    if bank.num_boxes != env.num_boxes:
+        raise episodes.EpisodeError(f"{path}: its scenes have {bank.num_boxes} box slots but the env was built for "
+                                    f"{env.num_boxes}; build it with world.dataset_env")
     pool = episodes.build_pool(eps, {sid: k for k, sid in enumerate(ids)}, bank, max(len(e.goals) for e in eps))
     return eps, build_params(env, bank, pool)

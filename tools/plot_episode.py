@@ -97,7 +97,7 @@ def episode_source(args, cfg, env):
     from memonav_jax import world
 
     if args.episodes is not None:
-        episodes, params = world.dataset_params(env, args.episodes, cfg.scenes.num_boxes)
+        episodes, params = world.dataset_params(env, args.episodes)
         return params, [str(e.episode_id) for e in episodes]
     bank = world.scene_bank(cfg, "val")
     params = world.episode_params(env, bank, args.pool_kind, args.count, args.seed)
@@ -317,6 +317,10 @@ def run(args) -> list[Path]:
 
     overrides = list(args.override) + forgetting_overrides(args.forget)
     cfg, actor, variables, loc_variables = load_policy(args.checkpoint, args.step, overrides)
+    if args.episodes is not None:
+        from memonav_jax import world
+
+        actor = world.dataset_actor(actor, args.episodes)  # the file's scenes, whatever the training config's
     params, names = episode_source(args, cfg, actor.env)
     ids = check_ids(args.ids, params.num_episodes, args.episodes or f"the sampled {args.pool_kind} pool")
     traj = record_episodes(actor, variables, loc_variables, params, np.asarray(ids), jax.random.PRNGKey(args.seed),

@@ -96,11 +96,12 @@ def sweep(args) -> dict:
                                                            list(args.override) + forgetting_overrides(p))
         for path in args.episodes:
             name = dataset_name(path)
+            path_actor = world.dataset_actor(actor, path)  # the file's scenes, whatever the training config's
             if name not in params_of:
-                _, params_of[name] = world.dataset_params(actor.env, path, cfg.scenes.num_boxes)
+                _, params_of[name] = world.dataset_params(path_actor.env, path)
                 most_goals = int(np.max(jax.device_get(params_of[name].pool.num_goals)))
                 datasets[name] = {"file": path, "num_goals": most_goals, "by_fraction": []}
-            results = evaluate_pool(actor, variables, loc_variables, params_of[name], jax.random.PRNGKey(args.seed),
+            results = evaluate_pool(path_actor, variables, loc_variables, params_of[name], jax.random.PRNGKey(args.seed),
                                     chunk=args.chunk, greedy=args.greedy)
             summary = summarise_results(params_of[name], results)
             datasets[name]["by_fraction"].append({"p": p, "summary": summary})

@@ -61,13 +61,14 @@ def dataset_name(path: str) -> str:
     return Path(path).stem
 
 
-def evaluate_dataset(actor, variables, loc_variables, path: str, num_boxes: int, seed: int, chunk: int,
+def evaluate_dataset(actor, variables, loc_variables, path: str, seed: int, chunk: int,
                      greedy: bool, limit: int | None = None, mesh=None) -> tuple[dict, list[dict]]:
     """(summary, per-episode records) of one dataset file (its first `limit` episodes if given)."""
     from memonav_jax import world
     from memonav_jax.evaluate.batch import evaluate_pool
 
-    eps, params = world.dataset_params(actor.env, path, num_boxes, limit=limit)
+    actor = world.dataset_actor(actor, path)  # the file's scenes, whatever the training config's
+    eps, params = world.dataset_params(actor.env, path, limit=limit)
     bar = tqdm(total=len(eps), desc=dataset_name(path), unit="ep")
     res = evaluate_pool(actor, variables, loc_variables, params, jax.random.PRNGKey(seed), chunk=chunk,
                         greedy=greedy, progress=bar.update, mesh=mesh)
@@ -105,7 +106,7 @@ def main(argv=None) -> int:
             actor = Actor(actor.env, actor.cfg, mesh=mesh)
         results = {}
         for path in args.episodes:
-            summary, per_episode = evaluate_dataset(actor, variables, loc_variables, path, cfg.scenes.num_boxes,
+            summary, per_episode = evaluate_dataset(actor, variables, loc_variables, path,
                                                     args.seed, args.chunk, args.greedy, args.limit,
                                                     mesh if mesh.size > 1 else None)
             results[dataset_name(path)] = {"file": path, "summary": summary, "episodes": per_episode}

@@ -60,14 +60,22 @@ def _interleave(per_scene: list[list[Episode]]) -> list[Episode]:
 
 def make_dataset(bank_or_scene_ids, kind: str, count: int, seed: int, split: str = "train",
                  num_boxes: int = DEFAULT_NUM_BOXES, cfg: EpisodeConfig = EpisodeConfig(),
-                 progress: bool = False) -> dict:
+                 progress: bool = False, scene_source: dict | None = None) -> dict:
     """A JSON-ready dataset dict of `count` episodes of `kind`, spread evenly over the scenes.
 
     bank_or_scene_ids: a `Scene` bank (leading axis S), a list of `Scene`s, or a list of scene
     ids (built with `scenes.generate_scene(id, num_boxes)`).  Each scene draws from its own
     generator seeded by (seed, scene_id, kind), so a scene's episodes do not depend on the others.
+    scene_source: the `scenes.source` record that rebuilds the scenes, written as the header's
+    "scenes" (for scene ids it defaults to the procedural record; a file without one cannot be
+    loaded without a scene lookup).
     """
     check_kind(kind)
+    if scene_source is None and not isinstance(bank_or_scene_ids, Scene) and not all(
+            isinstance(s, Scene) for s in bank_or_scene_ids):
+        from memonav_jax.env.scenes.source import procedural_record
+
+        scene_source = procedural_record(num_boxes)
     scenes = _scenes_from(bank_or_scene_ids, num_boxes)
     if not scenes:
         raise ValueError("make_dataset needs at least one scene")
@@ -81,8 +89,11 @@ def make_dataset(bank_or_scene_ids, kind: str, count: int, seed: int, split: str
     for scene, n in iterator:
         rng = np.random.default_rng([seed, int(scene.scene_id), KINDS.index(kind)])
         per_scene.append(sample_episodes(scene, kind, n, rng, cfg))
-    return {"format": FORMAT, "version": VERSION, "split": split, "kind": kind, "num_boxes": int(scenes[0].num_boxes),
-            "seed": int(seed), "episodes": [episode_to_json(e) for e in _interleave(per_scene)]}
+    header = {"format": FORMAT, "version": VERSION, "split": split, "kind": kind, "num_boxes": int(scenes[0].num_boxes),
+              "seed": int(seed)}
+    if scene_source is not None:
+        header["scenes"] = scene_source
+    return {**header, "episodes": [episode_to_json(e) for e in _interleave(per_scene)]}
 
 
 def save_dataset(dataset: dict, path: str) -> None:
@@ -175,16 +186,46 @@ def _check_leg(e: Episode, k: int, d: float, free, cells, graph) -> None:
                            f"disagrees with the recomputed {d:.2f} m (tolerance {GEODESIC_TOLERANCE} m)")
 
 
-def load_dataset(path: str, scenes_lookup: Callable[[int], Scene | None] | Mapping[int, Scene],
+def scene_source_of(path: str, data: dict | None = None) -> dict:
+    """The "scenes" record of a dataset file (`scenes.source`); EpisodeError if it has none."""
+    data = _read_header(path) if data is None else data
+    record = data.get("scenes")
+    if not isinstance(record, dict):
+        raise EpisodeError(f"{path}: the file does not say which scenes it was made on (no 'scenes' header); "
+                           "regenerate it with tools/make_episodes.py")
+    return record
+
+
+def dataset_num_boxes(path: str) -> int:
+    """The box-slot count of a dataset file's scenes (its "scenes" record)."""
+    record = scene_source_of(path)
+    if not isinstance(record.get("num_boxes"), int):
+        raise EpisodeError(f"{path}: the 'scenes' header has no integer num_boxes")
+    return record["num_boxes"]
+
+
+def dataset_scene_lookup(path: str, data: dict | None = None) -> Callable[[int], Scene | None]:
+    """scene id → `Scene` rebuilt from the file's "scenes" record; EpisodeError if it cannot be."""
+    from memonav_jax.env.scenes.source import SceneSourceError, scene_lookup
+
+    try:
+        return scene_lookup(scene_source_of(path, data), where=path, base_dir=os.path.dirname(os.path.abspath(path)))
+    except SceneSourceError as err:
+        raise EpisodeError(str(err)) from err
+
+
+def load_dataset(path: str, scenes_lookup: Callable[[int], Scene | None] | Mapping[int, Scene] | None = None,
                  check_geodesic: bool = True) -> list[Episode]:
     """Reads and validates a dataset file; returns its episodes in file order.
 
     scenes_lookup: scene id → `Scene` (a callable that returns None or raises for unknown ids,
-    or a mapping).  Raises EpisodeError for bad JSON, a wrong format, version or kind, a
+    or a mapping); None rebuilds the scenes from the file's "scenes" record.  Raises EpisodeError for bad JSON, a wrong format, version or kind, a
     malformed record (or a goal count other than the kind's), an unknown scene, a start or goal outside the free cells, an unreachable goal, or a
     recorded leg geodesic more than 0.3 m from the recomputed one (skipped if not check_geodesic).
     """
     data = _read_header(path)
+    if scenes_lookup is None:
+        scenes_lookup = dataset_scene_lookup(path, data)
     episodes = [episode_from_json(r) for r in data["episodes"]]
     expected_goals = num_goals_of(data["kind"])
     for e in episodes:
