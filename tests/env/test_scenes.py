@@ -4,19 +4,17 @@ from __future__ import annotations
 
 import importlib.util
 import itertools
+import json
 import warnings
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 from scipy import ndimage
 
-from memonav_jax.env import mjx_model, scenes
-from memonav_jax.env.mjx_import import mjx
-from memonav_jax.env.scenes import layout, mjcf, occupancy, simple
+from memonav_jax.env import episodes, scenes
+from memonav_jax.env.episodes import dataset
+from memonav_jax.env.scenes import layout, mjcf, occupancy, procedural, simple, source
 from memonav_jax.env.scenes.scene import (
     CEILING_SLOT,
     FIRST_OBJECT_SLOT,
@@ -29,6 +27,7 @@ from memonav_jax.env.scenes.scene import (
     WALL_HEIGHT,
     cell_centers,
 )
+from tests.helpers import assert_trees_equal
 
 ROOT = Path(__file__).resolve().parents[2]
 HOUSE_IDS = tuple(range(30))
@@ -190,7 +189,7 @@ def test_windowed_occupancy_matches_full_grid(houses):
     def reference(scene):
         xs = cell_centers()
         gx, gy = np.meshgrid(xs, xs, indexing="ij")
-        r, e = occupancy.AGENT_RADIUS, scene.extent
+        r, e = occupancy.NAVIGATION_RADIUS, scene.extent
         blocked = (gx < r) | (gy < r) | (gx > e[0] - r) | (gy > e[1] - r)
         for k in np.flatnonzero(scene.box_valid)[FIRST_OBJECT_SLOT:]:
             if scene.box_center[k, 2] - scene.box_half[k, 2] >= occupancy.AGENT_HEIGHT:
@@ -282,70 +281,141 @@ def test_cache_dir_from_environment(tmp_path, monkeypatch):
 # ----------------------------------------------------------------------------- MJCF scenes
 
 ROOM_OBSTACLE = (2.5, 1.5, 0.3, 0.5, 0.8, np.radians(30.0))
+FAR_AWAY = np.array([50.0, -20.0, 1.0])  # where the MJCF twin of the room stands in its file
 
 
-def _room_mjcf() -> str:
-    """A 4 m × 4 m walled room with one yawed box: the MJCF twin of `box_room((4, 4), [ROOM_OBSTACLE])`."""
+def _room_mjcf(shift=FAR_AWAY, extra: str = "", floor: bool = True) -> str:
+    """A 4 m × 4 m walled room with one yawed box, standing at `shift`: the MJCF twin of
+    `box_room((4, 4), [ROOM_OBSTACLE])`, plus the geoms of `extra`."""
+    sx, sy, sz = shift
     walls = "".join(
-        f'<geom type="box" pos="{c[0]} {c[1]} {c[2]}" size="{h[0]} {h[1]} {h[2]}"/>'
+        f'<geom type="box" pos="{c[0] + sx} {c[1] + sy} {c[2] + sz}" size="{h[0]} {h[1]} {h[2]}"/>'
         for c, h in simple.outer_wall_boxes((4.0, 4.0))
     )
     x, y, hx, hy, h, yaw = ROOM_OBSTACLE
-    obstacle = f'<geom type="box" pos="{x} {y} {h / 2}" size="{hx} {hy} {h / 2}" euler="0 0 {np.degrees(yaw)}"/>'
-    floor = '<geom name="floor" type="plane" size="6 6 0.1" pos="2 2 0" rgba="0.5 0.5 0.5 1"/>'
-    return f"<mujoco><worldbody>{floor}{walls}{obstacle}</worldbody></mujoco>"
+    obstacle = (f'<geom name="table" type="box" pos="{x + sx} {y + sy} {h / 2 + sz}" size="{hx} {hy} {h / 2}" '
+                f'euler="0 0 {np.degrees(yaw)}" rgba="0.2 0.4 0.6 1"/>')
+    plane = f'<geom name="floor" type="plane" size="6 6 0.1" pos="{sx + 2} {sy + 2} {sz}"/>' if floor else ""
+    return f"<mujoco><worldbody>{plane}{walls}{obstacle}{extra}</worldbody></mujoco>"
+
+
+def _write(tmp_path, text: str, name: str = "scene.xml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
 
 
 @pytest.fixture(scope="module")
 def mjcf_room(tmp_path_factory):
-    path = tmp_path_factory.mktemp("mjcf") / "room.xml"
-    path.write_text(_room_mjcf())
-    return mjcf.load_mjcf_scene(path)
+    return mjcf.load_mjcf_scene(_write(tmp_path_factory.mktemp("mjcf"), _room_mjcf()), num_boxes=16)
 
 
-def test_mjcf_free_grid_matches_the_box_scene(mjcf_room):
-    _, free = mjcf_room
+def test_mjcf_room_is_moved_into_the_area_and_matches_the_box_scene(mjcf_room):
+    scene, offset = mjcf_room.scene, mjcf_room.offset
+    np.testing.assert_allclose(offset, [mjcf.MARGIN + 0.1 - 50.0, mjcf.MARGIN + 0.1 + 20.0, -1.0], atol=1e-5)
+    np.testing.assert_allclose(scene.extent, 4.2 + 2 * mjcf.MARGIN, atol=1e-5)
     reference = simple.box_room((4.0, 4.0), [ROOM_OBSTACLE]).free
-    assert free.shape == (GRID_SIZE, GRID_SIZE)
-    assert free.sum() > 800  # the inside of the room, not the 16 m grid around it
-    assert np.array_equal(free, reference)
+    shift = round((mjcf.MARGIN + 0.1) / GRID_CELL)
+    assert scene.free.sum() == reference.sum() > 600  # the inside of the room, not the ring around it
+    assert np.array_equal(scene.free[shift:shift + 40, shift:shift + 40], reference[:40, :40])
+    table = FIRST_OBJECT_SLOT + 4
+    assert scene.box_yaw[table] == pytest.approx(ROOM_OBSTACLE[5], abs=1e-5)
+    np.testing.assert_allclose(scene.box_rgb[table], [0.2, 0.4, 0.6], atol=1e-6)
+    assert scene.box_center[table, 2] == pytest.approx(0.4, abs=1e-5)  # the floor plane is now z = 0
 
 
-def test_mjcf_model_has_the_agent_and_casts_rays(mjcf_room):
-    model, _ = mjcf_room
-    geom = mjx_model.agent_geom_id(model)
-    assert geom >= 0 and model.nmat >= 1
-    assert model.geom_size[geom, 0] == pytest.approx(occupancy.AGENT_RADIUS)
-    top = model.geom_pos[geom, 2] + model.geom_size[geom, 1] + model.geom_size[geom, 0]
-    assert top == pytest.approx(occupancy.AGENT_HEIGHT)
-    data = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, data)
-    mx = mjx.put_model(model, impl="jax")
-    dist, hit = jax.jit(mjx.ray)(mx, mjx.put_data(model, data, impl="jax"), jnp.array([1.0, 1.0, 0.5]),
-                                 jnp.array([0.0, 1.0, 0.0]))
-    assert float(dist) == pytest.approx(3.0, abs=1e-4) and int(hit) == 2  # the wall at y = 4
+def test_mjcf_other_geoms_become_boxes_with_a_warning(tmp_path):
+    extra = ('<geom name="pot" type="cylinder" pos="51 -19 1.3" size="0.2 0.3"/>'
+             '<geom name="slab" type="box" pos="52.5 -17 1.5" size="0.3 0.3 0.1" euler="40 0 0"/>'
+             '<geom name="ghost" type="sphere" pos="51 -17 1.5" size="0.3" contype="0" conaffinity="0"/>')
+    with pytest.warns(mjcf.MJCFApproximationWarning) as record:
+        scene = mjcf.load_mjcf_scene(_write(tmp_path, _room_mjcf(extra=extra)), num_boxes=16).scene
+    messages = " ".join(str(w.message) for w in record)
+    assert "cylinder geom 'pot'" in messages and "box geom 'slab' is tilted" in messages and "ghost" not in messages
+    assert int(scene.box_valid.sum()) == FIRST_OBJECT_SLOT + 5 + 2  # walls, table, pot, slab; not the ghost
+    pot = FIRST_OBJECT_SLOT + 5
+    np.testing.assert_allclose(scene.box_half[pot], [0.2, 0.2, 0.3], atol=1e-5)
 
 
-def test_mjcf_errors(tmp_path):
+@pytest.mark.parametrize("text, message", [
+    (_room_mjcf(shift=(0, 0, 0), extra='<geom type="box" pos="17 2 0.5" size="0.2 0.2 0.5"/>'), "spans x -0.10..17.20"),
+    (_room_mjcf(extra='<geom type="plane" size="1 1 0.1" pos="51 -19 1" euler="30 0 0"/>'), "not horizontal"),
+    (_room_mjcf(extra='<geom type="box" pos="52 -18 1.5" size="1.9 1.9 0.5"/>'), "no enclosed free region"),
+    (("<mujoco><worldbody><geom type='plane' size='5 5 0.1'/><geom type='box' pos='1 1 0.5' size='0.3 0.3 0.5'/>"
+      "</worldbody></mujoco>"), "give scenes.start"),
+    ("<mujoco><worldbody><geom type='plane' size='5 5 0.1'/></worldbody></mujoco>", "no geom besides planes"),
+    ("<mujoco><worldbody><geom type='box'/></world", "could not parse"),
+])
+def test_mjcf_scenes_refused_with_the_reason(tmp_path, text, message):
+    path = _write(tmp_path, text)
+    with pytest.raises(mjcf.MJCFSceneError, match=message) as err:
+        mjcf.load_mjcf_scene(path, num_boxes=16)
+    assert str(path) in str(err.value)
+
+
+def test_mjcf_box_budget_and_missing_paths(tmp_path):
+    path = _write(tmp_path, _room_mjcf())
+    with pytest.raises(mjcf.MJCFSceneError, match="scenes.num_boxes >= 7"):
+        mjcf.load_mjcf_scene(path, num_boxes=6)
     with pytest.raises(FileNotFoundError):
         mjcf.load_mjcf_scene(tmp_path / "missing.xml")
-    broken = tmp_path / "broken.xml"
-    broken.write_text("<mujoco><worldbody><geom type='box'/></world")
-    with pytest.raises(ValueError, match="could not parse"):
-        mjcf.load_mjcf_scene(broken)
-    clash = tmp_path / "clash.xml"
-    clash.write_text("<mujoco><worldbody><body name='agent'><geom size='0.1'/></body></worldbody></mujoco>")
-    with pytest.raises(ValueError, match="agent"):
-        mjcf.load_mjcf_scene(clash)
+    with pytest.raises(mjcf.MJCFSceneError, match="not found"):
+        mjcf.scene_files([str(tmp_path / "nowhere")])
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(mjcf.MJCFSceneError, match="no .xml file"):
+        mjcf.scene_files([str(empty)])
+    assert mjcf.scene_files([str(tmp_path)]) == [path]
 
 
-def test_enclosed_region_prefers_the_inside():
-    blocked = np.zeros((20, 20), bool)
-    blocked[5, 5:10] = blocked[9, 5:10] = blocked[5:10, 5] = blocked[5:10, 9] = True
-    inside = mjcf.enclosed_region(blocked)
-    assert inside.sum() == 9 and inside[7, 7]
-    open_scene = mjcf.enclosed_region(np.zeros((6, 6), bool))
-    assert open_scene.all()
+def test_mjcf_start_point_picks_its_region(tmp_path):
+    open_scene = ("<mujoco><worldbody><geom type='plane' size='5 5 0.1'/>"
+                  "<geom type='box' pos='1 1 0.5' size='0.3 0.3 0.5'/></worldbody></mujoco>")
+    path = _write(tmp_path, open_scene)
+    loaded = mjcf.load_mjcf_scene(path, num_boxes=8, start=(1.0, 0.3))  # beside the box, in the ring around it
+    cell = occupancy.cell_of(np.array([1.0, 0.3]) + loaded.offset[:2])
+    assert loaded.scene.free[cell[0], cell[1]] and loaded.scene.free.sum() > 100
+    room = _write(tmp_path, _room_mjcf(), "room.xml")
+    outside = mjcf.load_mjcf_scene(room, num_boxes=16, start=(FAR_AWAY[0] - 0.45, FAR_AWAY[1] + 2.0))
+    inside = mjcf.load_mjcf_scene(room, num_boxes=16)
+    assert not np.any(outside.scene.free & inside.scene.free)
+    with pytest.raises(mjcf.MJCFSceneError, match="scenes.start lies in a blocked cell"):
+        mjcf.load_mjcf_scene(room, num_boxes=16, start=(FAR_AWAY[0] + 2.5, FAR_AWAY[1] + 1.5))
+
+
+def test_scene_source_records_rebuild_their_scenes(tmp_path):
+    room = _write(tmp_path, _room_mjcf(), "room.xml")
+    built, record = source.mjcf_scenes([str(room)], num_boxes=16)
+    lookup = source.scene_lookup(json.loads(json.dumps(record)))
+    assert_trees_equal(lookup(0), built[0])
+    assert lookup(1) is None
+    room.write_text(_room_mjcf(shift=(0, 0, 0)))
+    with pytest.raises(source.SceneSourceError, match="changed since the episodes were made"):
+        source.scene_lookup(record)(0)
+    stale = {**source.procedural_record(64), "generator_version": procedural.GENERATOR_VERSION - 1}
+    with pytest.raises(source.SceneSourceError, match="generator version"):
+        source.scene_lookup(stale, where="old.json")
+    assert source.scene_lookup(source.room_record(4.0, 8))(0).num_boxes == 8
+    with pytest.raises(source.SceneSourceError, match="not one of"):
+        source.scene_lookup({"source": "lidar", "num_boxes": 8})
+
+
+def test_episode_file_records_and_reloads_its_mjcf_scenes(tmp_path):
+    room = _write(tmp_path, _room_mjcf(), "room.xml")
+    bank, record = source.mjcf_scenes([str(tmp_path)], num_boxes=16)
+    data = episodes.make_dataset(bank, "1goal_easy", 6, seed=1, num_boxes=16, scene_source=record)
+    path = str(tmp_path / "eps.json")
+    episodes.save_dataset(data, path)
+    loaded = episodes.load_dataset(path)
+    assert [e.episode_id for e in loaded] == [r["episode_id"] for r in data["episodes"]]
+    assert dataset.dataset_num_boxes(path) == 16
+    room.write_text(room.read_text().replace('name="table"', 'name="desk"'))
+    with pytest.raises(episodes.EpisodeError, match="changed since"):
+        episodes.load_dataset(path)
+    headless = {k: v for k, v in data.items() if k != "scenes"}
+    episodes.save_dataset(headless, path)
+    with pytest.raises(episodes.EpisodeError, match="no 'scenes' header"):
+        episodes.load_dataset(path)
 
 
 # ----------------------------------------------------------------------------- tools/show_scene.py

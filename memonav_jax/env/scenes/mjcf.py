@@ -18,7 +18,7 @@ Placement: the scene is moved so its floor is z = 0 and its footprint (the xy bo
 its geoms, planes excluded) starts `MARGIN` metres from the origin; the `Scene`'s extent is the
 footprint plus `MARGIN` on every side, so the outside of the user's walls is a ring of free
 space that touches the extent's edge.  A footprint wider than ``GRID_SIZE * GRID_CELL - 2 *
-MARGIN`` (15 m) is refused with its bounds named.  `MJCFScene.offset` is the shift applied.
+MARGIN`` (14.4 m) is refused with its bounds named.  `MJCFScene.offset` is the shift applied.
 
 Navigable region (one notion of passable: `occupancy.blocked_cells` with the physics'
 clearance): the free component holding ``start`` (a point in the file's own coordinates) when
@@ -32,8 +32,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import mujoco
 import numpy as np
@@ -51,7 +51,7 @@ from memonav_jax.env.scenes.scene import (
 )
 from memonav_jax.env.scenes.simple import set_box, set_floor_and_ceiling
 
-MARGIN = 0.5  # metres of free space added around a user's footprint
+MARGIN = 0.8  # metres of free space around a user's footprint: wider than 2 * NAVIGATION_RADIUS + a cell
 TILT_TOLERANCE = 1e-4  # |1 - R_zz| below which a rotation counts as yaw-only
 APPROXIMATED = {int(getattr(mujoco.mjtGeom, f"mjGEOM_{name.upper()}")): name
                 for name in ("sphere", "capsule", "cylinder", "ellipsoid", "mesh")}

@@ -14,8 +14,9 @@ picture tools rebuild the file's scenes from the file, never from a training con
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Literal, Sequence
+from typing import Literal
 
 from memonav_jax.env.scenes import mjcf, procedural
 from memonav_jax.env.scenes.scene import Scene
