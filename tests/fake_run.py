@@ -41,7 +41,7 @@ def write_fake_run(root: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:
     meta = {"stage": "bc", "stage_update": 1, "completed": True, "config": configlib.to_dict(cfg)}
     Checkpointer(root / "run" / "checkpoints").save(1, {"update": np.int32(1)}, meta,
                                                     policy={"variables": variables, "loc_variables": loc_variables})
-    house = scenes.generate_scene(int(scenes.scene_ids("val", 1)[0]), NUM_BOXES)
-    dataset = episodes.make_dataset([house], "1goal_easy", 2, seed=0, split="val", num_boxes=NUM_BOXES)
+    house_ids = scenes.scene_ids("val", 1)  # by id, so the file records how to rebuild its house
+    dataset = episodes.make_dataset(house_ids, "1goal_easy", 2, seed=0, split="val", num_boxes=NUM_BOXES)
     episodes.save_dataset(dataset, str(root / "val_easy.json"))
     return root / "run", root / "val_easy.json"
