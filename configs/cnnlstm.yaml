@@ -1,5 +1,6 @@
-# CNN-LSTM baseline (the paper's reproduction): no map; goal and observation embeddings
-# concatenated and projected, four consecutive frames condensed, then the LSTM policy.
+# CNN-LSTM baseline (the paper's reproduction): the cnnlstm preset (no map; goal and observation
+# embeddings concatenated and projected, four consecutive frames condensed, then the LSTM policy).
+# No map means no F_loc, so no pretraining stage.
 base: memonav.yaml
-agent: {variant: cnnlstm, ltm: none, forgetting: false}
+agent: {variant: cnnlstm}
 run: {stages: [bc, ppo]}

@@ -1,3 +1,3 @@
-# VGM (ICCV 2021): GCN graph memory, no LTM, no forgetting; otherwise as memonav.yaml.
+# VGM (ICCV 2021): the vgm preset (GCN graph memory, no LTM, no forgetting); otherwise as memonav.yaml.
 base: memonav.yaml
-agent: {variant: vgm, graph: gcn, ltm: none, forgetting: false}
+agent: {variant: vgm}

@@ -15,7 +15,8 @@ from memonav_jax import configlib
 from memonav_jax.agent.agent_config import AgentConfig
 from memonav_jax.env.navenv import EnvConfig
 
-Stage = Literal["pretrain", "bc", "ppo"]
+Stage = Literal["pretrain", "bc", "dagger", "ppo"]
+EpisodeKind = Literal["1goal_easy", "1goal_medium", "1goal_hard", "1goal_random", "2goal", "3goal", "4goal", "imitation"]
 
 
 def _positive(section: str, obj, *names: str) -> None:
@@ -42,6 +43,7 @@ class ScenesConfig:
     start: tuple[float, float] | None = None
 
     def __post_init__(self):
+        configlib.check_choices(self, "scenes")
         _positive("scenes", self, "train_count", "val_count", "num_boxes", "room_size")
         if self.source == "mjcf" and not self.paths:
             raise ValueError("scenes.source=mjcf needs scenes.paths: .xml files or directories, "
@@ -53,13 +55,16 @@ class ScenesConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PoolConfig:
-    """Training episode pools: `size` episodes of `kind`, resampled every `refresh_every` updates."""
+    """Training episode pools: `size` episodes of `kind` (PPO) or `imitation_kind` (BC, DAgger),
+    resampled every `refresh_every` updates."""
 
-    kind: str = "1goal_hard"
+    kind: EpisodeKind = "1goal_hard"
+    imitation_kind: EpisodeKind = "imitation"
     size: int = 2048
     refresh_every: int = 50
 
     def __post_init__(self):
+        configlib.check_choices(self, "pool")
         _positive("pool", self, "size", "refresh_every")
 
 
@@ -81,7 +86,13 @@ class PretrainConfig:
 
 @dataclasses.dataclass(frozen=True)
 class BCConfig:
-    """Behaviour cloning from the shortest-path expert, teacher-forced clips (REFERENCE §10.2)."""
+    """Behaviour cloning from the shortest-path expert, teacher-forced clips (REFERENCE §10.2).
+
+    random_phase: the expert streams start at random phases, so clips start anywhere in an
+    episode (memory and time index reset at the clip start).  stop_weight: loss weight of STOP
+    labels (the other classes weigh 1).  goal_yaw_augment: roll every goal panorama's columns by a
+    fresh random shift each update (a free 360° rotation; the policy is not rotation invariant).
+    """
 
     updates: int = 2000
     num_envs: int = 256
@@ -89,14 +100,64 @@ class BCConfig:
     lr: float = 1e-4
     max_grad_norm: float = 1.0
     aux_coef: float = 1.0
+    stop_weight: float = 1.0
+    random_phase: bool = True
+    goal_yaw_augment: bool = True
 
     def __post_init__(self):
-        _positive("bc", self, "updates", "num_envs", "clip_len", "lr", "max_grad_norm")
+        _positive("bc", self, "stop_weight", "updates", "num_envs", "clip_len", "lr", "max_grad_norm")
+
+
+@dataclasses.dataclass(frozen=True)
+class DAggerConfig:
+    """On-policy imitation (train/dagger.py): the learner acts, the in-env expert labels each state.
+
+    beta_start → beta_end: probability of executing the expert's action, linear over beta_updates.
+    wrong_stop: a learner STOP the expert would not make executes the expert's action ("expert")
+    or ends the episode ("end").  noise: actuation noise on while acting, as at evaluation.
+    value_coef, gamma, gae_lambda: the critic is fitted to these rollouts' GAE returns.
+    """
+
+    updates: int = 500
+    num_envs: int = 256
+    rollout_len: int = 64
+    lr: float = 1e-4
+    max_grad_norm: float = 1.0
+    aux_coef: float = 1.0
+    stop_weight: float = 1.0
+    value_coef: float = 0.5
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    beta_start: float = 0.5
+    beta_end: float = 0.0
+    beta_updates: int = 250
+    wrong_stop: Literal["expert", "end"] = "expert"
+    noise: bool = True
+    goal_yaw_augment: bool = True
+    remat: bool = True
+
+    def __post_init__(self):
+        _positive("dagger", self, "updates", "num_envs", "rollout_len", "lr", "max_grad_norm", "stop_weight")
+        if self.wrong_stop not in ("expert", "end"):
+            raise ValueError(f"dagger.wrong_stop must be 'expert' or 'end', got {self.wrong_stop!r}")
+        for name in ("beta_start", "beta_end"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"dagger.{name} must be a probability in [0, 1], got {getattr(self, name)}")
+        if self.beta_updates < 0:
+            raise ValueError(f"dagger.beta_updates must be >= 0, got {self.beta_updates}")
+        if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
+            raise ValueError("dagger.gamma must be in (0, 1] and dagger.gae_lambda in [0, 1]")
 
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
-    """Recurrent PPO (REFERENCE §10.3, with more envs and shorter segments)."""
+    """Recurrent PPO (REFERENCE §10.3, with more envs and shorter segments).
+
+    noise: actuation noise on while acting.  value_warmup_updates: the first updates train the
+    critic head alone.  value_clip: the value loss's clip range in the returns' units (0 = none).
+    expert_coef: weight of a CE term against the in-env expert's labels, decayed linearly to 0
+    over expert_decay_updates (0 = constant).
+    """
 
     updates: int = 1000
     num_envs: int = 1024
@@ -113,8 +174,16 @@ class PPOConfig:
     aux_coef: float = 1.0
     max_grad_norm: float = 0.2
     remat: bool = True
+    noise: bool = True
+    value_warmup_updates: int = 0
+    value_clip: float = 1.0
+    expert_coef: float = 0.0
+    expert_decay_updates: int = 0
 
     def __post_init__(self):
+        for name in ("value_warmup_updates", "value_clip", "expert_coef", "expert_decay_updates"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"ppo.{name} must be >= 0, got {getattr(self, name)}")
         _positive("ppo", self, "updates", "num_envs", "rollout_len", "epochs", "minibatches", "lr", "max_grad_norm")
         if self.num_envs % self.minibatches:
             raise ValueError(f"ppo.num_envs ({self.num_envs}) must be divisible by ppo.minibatches ({self.minibatches})")
@@ -128,10 +197,11 @@ class EvalConfig:
 
     every: int = 100  # updates between validations, and at each stage's end; 0 = never
     episodes: int = 128
-    kind: str = "1goal_hard"
+    kind: EpisodeKind = "1goal_hard"
     greedy: bool = False
 
     def __post_init__(self):
+        configlib.check_choices(self, "eval")
         _positive("eval", self, "episodes")
         if self.every < 0:
             raise ValueError(f"eval.every must be >= 0 (0 = no validation during training), got {self.every}")
@@ -156,7 +226,7 @@ class RunConfig:
         if self.devices < 0:
             raise ValueError(f"run.devices must be >= 0 (0 = all), got {self.devices}")
         if not self.stages:
-            raise ValueError("run.stages must name at least one of pretrain, bc, ppo")
+            raise ValueError("run.stages must name at least one of pretrain, bc, dagger, ppo")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,6 +239,7 @@ class Config:
     agent: AgentConfig = AgentConfig()
     pretrain: PretrainConfig = PretrainConfig()
     bc: BCConfig = BCConfig()
+    dagger: DAggerConfig = DAggerConfig()
     ppo: PPOConfig = PPOConfig()
     eval: EvalConfig = EvalConfig()
     run: RunConfig = RunConfig()
@@ -177,7 +248,9 @@ class Config:
 def load_config(path: str | None = None, overrides: tuple[str, ...] | list[str] = ()) -> Config:
     """The config from a YAML file (or the defaults when `path` is None) with dotted overrides.
 
-    Raises `configlib.ConfigError` naming the offending key on any invalid input.
+    Defaults, then the preset of the named `agent.variant`, then every key the file or an
+    override gives.  Raises `configlib.ConfigError` naming the offending key on any invalid input.
     """
-    cfg = configlib.load_yaml(Config, path) if path else Config()
-    return configlib.apply_overrides(cfg, list(overrides))
+    if path:
+        return configlib.load_yaml(Config, path, list(overrides))
+    return configlib.build(Config, {}, list(overrides))

@@ -15,13 +15,23 @@ dataclasses and back, checking every key and value against the fields' annotatio
   another with a top-level ``base: other.yaml`` (relative to the file; nested sections merge,
   other values replace).  The top-level key ``base`` is therefore reserved in files.
 
+* ``build(cls, data, overrides)``: the config from plain data (a file's merged mapping) and
+  overrides laid on it as data, then built once, so presets see every explicit key.
+* Presets: a dataclass may define a classmethod ``config_preset(given, base) -> mapping`` giving
+  values for the keys *not* in ``given`` (e.g. the named agent variant's settings).  The order is
+  field defaults (or ``base``) -> preset -> explicit keys.
+
+Float values must be finite: NaN and ±inf are refused for every float key, from files and
+overrides alike.  ``check_choices(obj, section)`` re-checks a dataclass's ``Literal`` fields for
+objects built directly in Python.
+
 Supported annotations: ``int``, ``float`` (ints accepted), ``bool`` (only real booleans), ``str``,
 ``Literal[...]``, ``tuple[T, ...]``, ``tuple[A, B]``, ``list[T]``, ``dict[K, V]``, ``Optional[T]``
 / ``T | None``, other unions, ``Any`` and nested dataclasses.  Annotations are resolved with
 `typing.get_type_hints`, so config classes must live at module level.
 
-Errors are `ConfigError` (a ``ValueError``) with one-line messages for a CLI; `cli_error_exit`
-prints ``error: <message>`` to stderr and exits with status 2.
+Errors are `ConfigError` (a ``ValueError``) with one-line messages for a CLI; every CLI exits
+through `memonav_jax.cli.error_exit` (``error: <message>`` on stderr, status 2).
 """
 
 from __future__ import annotations
@@ -29,13 +39,13 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import functools
+import math
 import re
-import sys
 import types
 import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal, NoReturn, Union, get_args, get_origin
+from typing import Any, Literal, Union, get_args, get_origin
 
 import numpy as np
 import yaml
@@ -50,12 +60,6 @@ class ConfigError(ValueError):
 
     def __init__(self, message: str):
         super().__init__(str(message).replace("\n", " "))
-
-
-def cli_error_exit(exc: BaseException) -> NoReturn:
-    """Prints ``error: <message>`` (one line) to stderr and exits with status 2."""
-    print(f"error: {str(exc).replace(chr(10), ' ')}", file=sys.stderr)
-    raise SystemExit(2)
 
 
 # ----------------------------------------------------------------------------- YAML 1.2 scalars
@@ -212,16 +216,38 @@ def _build(cls: type, data: Any, path: str, base: Any = None) -> Any:
     for name in data:
         if name not in annotations:
             raise _unknown_key_error(path, name, list(annotations))
+    preset = _preset_of(cls, data, base)
     values = {}
     for name, annotation in annotations.items():
         key, default = _join(path, name), _default_of(cls, name, base)
         if name in data:
             values[name] = _coerce(data[name], annotation, key, default)
+        elif name in preset:
+            values[name] = _coerce(preset[name], annotation, key, default)
         elif default is _MISSING:
             raise ConfigError(f"missing required key '{key}'")
         else:
             values[name] = default
     return _instantiate(cls, values, path)
+
+
+def _preset_of(cls: type, data: Mapping, base: Any) -> Mapping:
+    """The values ``cls.config_preset`` gives the keys missing from ``data`` ({} without a hook)."""
+    hook = getattr(cls, "config_preset", None)
+    return dict(hook(data, base)) if hook is not None else {}
+
+
+def check_choices(obj: Any, section: str) -> None:
+    """Raises ValueError naming ``section.field`` and the valid choices for a ``Literal`` field
+    of the dataclass ``obj`` that holds another value (for configs built directly in Python)."""
+    for name, annotation in _field_types(type(obj)).items():
+        if get_origin(annotation) is Literal and not _is_option(getattr(obj, name), get_args(annotation)):
+            raise ValueError(f"{section}.{name} must be {_type_name(annotation)}, "
+                             f"got {_show(getattr(obj, name))}")
+
+
+def _is_option(value: Any, options: tuple) -> bool:
+    return any(value == option and type(value) is type(option) for option in options)
 
 
 # ----------------------------------------------------------------------------- value checks
@@ -256,6 +282,8 @@ def _coerce_scalar(value: Any, annotation: type, key: str) -> Any:
     if annotation is int and isinstance(value, (int, np.integer)) and not is_bool:
         return int(value)
     if annotation is float and isinstance(value, (int, float, np.integer, np.floating)) and not is_bool:
+        if not math.isfinite(value):
+            raise ConfigError(f"'{key}' must be a finite number, got {float(value)!r}")
         return float(value)
     if annotation is str and isinstance(value, str):
         return value
@@ -268,6 +296,8 @@ def _coerce_union(value: Any, annotation: Any, key: str, default: Any) -> Any:
         if len(arms) < len(get_args(annotation)):
             return None
         raise _type_error(key, annotation, value)
+    if float in arms and isinstance(value, (float, np.floating)) and not math.isfinite(value):
+        return _coerce_scalar(value, float, key)  # names the non-finite value
     if len(arms) == 1 and arms[0] not in (bool, int, float, str):
         return _coerce(value, arms[0], key, default)  # keeps the section's or item's own message
     for arm in arms:
@@ -280,9 +310,8 @@ def _coerce_union(value: Any, annotation: Any, key: str, default: Any) -> Any:
 
 def _coerce_literal(value: Any, annotation: Any, key: str) -> Any:
     options = get_args(annotation)
-    for option in options:
-        if value == option and type(value) is type(option):
-            return option
+    if _is_option(value, options):
+        return value
     message = f"'{key}' must be {_type_name(annotation)}, got {_show(value)}"
     close = difflib.get_close_matches(str(value), [str(o) for o in options], n=1, cutoff=0.5)
     raise ConfigError(f"{message}; did you mean {close[0]!r}?" if close else message)
@@ -357,15 +386,30 @@ def apply_overrides(cfg: Any, overrides: Sequence[str]) -> Any:
     Raises ConfigError as `from_dict` does, and on an item without ``=``.
     """
     _require_dataclass_instance(cfg)
+    return _build(type(cfg), overrides_as_data(type(cfg), overrides), "", base=cfg)
+
+
+def overrides_as_data(cls: type, overrides: Sequence[str]) -> dict:
+    """Dotted ``key=value`` overrides as a nested mapping of values read for ``cls``'s fields."""
     if isinstance(overrides, str):
         raise ConfigError(f"overrides must be a list of 'key=value' strings, got the single string "
                           f"{overrides!r}; wrap it in a list")
     nested: dict = {}
     for item in overrides:
         key, raw = _split_override(item)
-        annotation = _annotation_at(type(cfg), key)
+        annotation = _annotation_at(cls, key)
         _set_nested(nested, key, _parse_override_value(raw, annotation, key))
-    return _build(type(cfg), nested, "", base=cfg)
+    return nested
+
+
+def build(cls: type, data: Mapping, overrides: Sequence[str] = ()) -> Any:
+    """``cls`` from ``data`` with the overrides merged into it as data, built once.
+
+    Every key given in ``data`` or an override counts as explicit (a preset fills only the rest).
+    Raises ConfigError as `from_dict` and `apply_overrides` do.
+    """
+    _require_dataclass_type(cls)
+    return _build(cls, _deep_merge(dict(data), overrides_as_data(cls, overrides)), "")
 
 
 def _split_override(item: Any) -> tuple[str, str]:
@@ -483,7 +527,7 @@ def load_yaml(cls: type, path: str | Path, overrides: Sequence[str] = ()) -> Any
         cfg = _build(cls, data, "")
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
-    return apply_overrides(cfg, overrides)
+    return build(cls, data, overrides) if overrides else cfg
 
 
 def _read_with_bases(path: Path, seen: tuple[Path, ...]) -> dict:

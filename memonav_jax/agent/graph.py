@@ -33,7 +33,7 @@ map node gets the global node as one extra, always-present neighbour slot — O(
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, Literal, get_args
 
 import flax.linen as nn
 import jax
@@ -41,8 +41,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-GATV2_IMPLS = ("neighbours", "dense")
-GATHER_METHODS = ("onehot", "index")
+GATv2Impl = Literal["neighbours", "dense"]
+GATv2Gather = Literal["onehot", "index"]
+GATV2_IMPLS = get_args(GATv2Impl)
+GATHER_METHODS = get_args(GATv2Gather)
 LEAKY_SLOPE = 0.2
 PRIORITY_LIMIT = 1e30  # priorities are clipped to ±this so they rank above missing neighbours
 

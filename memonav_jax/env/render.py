@@ -27,17 +27,21 @@ is hit at distance 0, where `mjx.ray` would return its exit face.
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from memonav_jax import configlib
 from memonav_jax.env.mjx_import import mjx
 from memonav_jax.env.scenes.scene import Scene
 
-BACKENDS = ("fast", "mjx")
-FAST_VARIANTS = ("auto", "reduce", "packed", "unrolled", "scan")
+Backend = Literal["fast", "mjx"]
+FastVariant = Literal["auto", "reduce", "packed", "unrolled", "scan"]
+BACKENDS = get_args(Backend)
+FAST_VARIANTS = get_args(FastVariant)
 AUTO_VARIANT = {"cpu": "scan"}  # by jax.default_backend(); any other platform: "unrolled"
 TEMPLATE_AGENT_BODY = 1  # body id of the agent in the `mjx_model` template (0 is the world)
 FIRST_COLUMN_AZIMUTH = np.radians(165.0)
@@ -71,8 +75,8 @@ class PanoramaConfig:
     vfov_deg: float = 78.5
     camera_height: float = 0.88
     max_depth: float = 10.0
-    backend: str = "fast"
-    fast_variant: str = "auto"
+    backend: Backend = "fast"
+    fast_variant: FastVariant = "auto"
 
     def __post_init__(self):
         if int(self.height) < 1 or int(self.width) < 1:
@@ -81,10 +85,7 @@ class PanoramaConfig:
             raise ValueError(f"vfov_deg must be in (0, 180), got {self.vfov_deg}")
         if self.max_depth <= 0.0:
             raise ValueError(f"max_depth must be positive (metres), got {self.max_depth}")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.fast_variant not in FAST_VARIANTS:
-            raise ValueError(f"fast_variant must be one of {FAST_VARIANTS}, got {self.fast_variant!r}")
+        configlib.check_choices(self, "env.panorama")
 
 
 def default_config() -> PanoramaConfig:

@@ -8,10 +8,10 @@ from typing import Literal, Optional
 import pytest
 import yaml
 
+from memonav_jax.cli import entry_point, error_exit, refusing
 from memonav_jax.configlib import (
     ConfigError,
     apply_overrides,
-    cli_error_exit,
     from_dict,
     load_yaml,
     save_yaml,
@@ -186,7 +186,7 @@ def test_apply_overrides_example_from_the_brief():
 
 @pytest.mark.parametrize("override, attribute, expected", [
     ("ppo.lr=1e5", ("ppo", "lr"), 100000.0),  # YAML 1.2 float; PyYAML's 1.1 rules give a str
-    ("ppo.lr=.inf", ("ppo", "lr"), float("inf")),
+    ("ppo.lr=-1.5E-3", ("ppo", "lr"), -1.5e-3),
     ("ppo.lr=2", ("ppo", "lr"), 2.0),
     ("env.batch=0x10", ("env", "batch"), 16),
     ("env.batch=010", ("env", "batch"), 10),  # decimal, not YAML 1.1 octal
@@ -223,6 +223,9 @@ def test_later_overrides_win_and_sections_merge_with_current_values():
     (["ppo.lr.x=1"], "'ppo.lr' is a float value, not a section; cannot set 'ppo.lr.x'"),
     (["ppo.lr=abc"], "'ppo.lr' expects float, got 'abc' (str)"),
     (["ppo.epochs=1.5"], "'ppo.epochs' expects int, got 1.5 (float)"),
+    (["ppo.lr=.nan"], "'ppo.lr' must be a finite number, got nan"),
+    (["ppo.lr=-.inf"], "'ppo.lr' must be a finite number, got -inf"),
+    (["ppo.clip=.inf"], "'ppo.clip' must be a finite number, got inf"),
     (["ppo.normalise_advantage=yes"], "'ppo.normalise_advantage' expects bool, got 'yes' (str)"),
     (["ppo.normalise_advantage=1"], "'ppo.normalise_advantage' expects bool, got 1 (int)"),
     (["agent.variant=vgn"], "'agent.variant' must be one of"),
@@ -240,7 +243,7 @@ def test_override_errors(overrides, expected):
 
 
 TRICKY = ExperimentConfig(
-    env=EnvConfig(batch=4, panorama=PanoramaConfig(height=8, width=24, max_depth=float("inf"))),
+    env=EnvConfig(batch=4, panorama=PanoramaConfig(height=8, width=24, max_depth=1e300)),
     ppo=PPOConfig(lr=1e-10, clip=None),
     agent=AgentConfig(variant="vgm", hidden_sizes=(3,), forget=ForgetConfig(0.25)),
     run_name="1e5",
@@ -297,9 +300,30 @@ def test_load_yaml_errors_name_the_file(tmp_path, files, expected):
     assert message.startswith(expected.format(d=tmp_path))
 
 
-def test_cli_error_exit_prints_one_line_and_exits_2(capsys):
+def test_error_exit_prints_one_line_and_exits_2(capsys):
     with pytest.raises(SystemExit) as info:
-        cli_error_exit(ConfigError("unknown key 'ppo.lrr'\nsecond line"))
+        error_exit(ConfigError("unknown key 'ppo.lrr'\nsecond line"))
     assert info.value.code == 2
     captured = capsys.readouterr()
     assert captured.err == "error: unknown key 'ppo.lrr' second line\n" and captured.out == ""
+
+
+def test_refusing_turns_the_named_errors_into_the_exit_and_lets_others_through(capsys):
+    with pytest.raises(SystemExit) as info:
+        with refusing(ConfigError, status=3):
+            raise ConfigError("bad key")
+    assert info.value.code == 3 and capsys.readouterr().err == "error: bad key\n"
+    with pytest.raises(KeyError):
+        with refusing(ConfigError):
+            raise KeyError("not a config problem")
+
+
+def test_entry_point_returns_the_status_of_an_error_exit(capsys):
+    @entry_point
+    def main(argv=None) -> int:
+        if argv:
+            error_exit(f"bad argument {argv[0]}")
+        return 0
+
+    assert main([]) == 0 and main(["--x"]) == 2
+    assert capsys.readouterr().err == "error: bad argument --x\n"
