@@ -1,0 +1,123 @@
+"""tools/compare.py: what it runs, what it skips on a second call, the table it assembles."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from helpers import TINY, tiny_config
+
+from memonav_jax import configlib
+from tools import compare
+
+
+def fake_summary(value: float) -> dict:
+    keys = ("sr", "spl", "pr", "ppl")
+    return {**{k: value for k in keys}, **{k + "_lo": value - 0.01 for k in keys},
+            **{k + "_hi": value + 0.01 for k in keys}}
+
+
+class FakeRunner:
+    """Stands in for the train / evaluate subprocesses and records what was asked of it."""
+
+    def __init__(self, train_status: int = 0):
+        self.commands: list[list[str]] = []
+        self.train_status = train_status
+
+    def __call__(self, command: list[str]) -> int:
+        self.commands.append(command)
+        if command[2] == "memonav_jax.train":
+            run_dir = Path(command[command.index("--run-dir") + 1])
+            (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+            configlib.save_yaml(tiny_config(), run_dir / "config.yaml")
+            return self.train_status
+        dataset = Path(command[command.index("--episodes") + 1]).stem
+        out = Path(command[command.index("--out") + 1])
+        value = 0.5 if "vgm" in command[command.index("--checkpoint") + 1] else 0.7
+        out.write_text(json.dumps({"datasets": {dataset: {"summary": fake_summary(value)}}}))
+        return 0
+
+    def kinds(self) -> list[str]:
+        return [c[2] for c in self.commands]
+
+
+def experiment(tmp_path) -> compare.Experiment:
+    return compare.Experiment(config="configs/quick.yaml", out=tmp_path / "cmp", overrides=("bc.updates=3",))
+
+
+def test_runs_what_is_missing_and_nothing_twice(tmp_path):
+    exp, runner = experiment(tmp_path), FakeRunner()
+    compare.run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_2goal"], runner)
+    assert runner.kinds() == ["memonav_jax.train"] + ["memonav_jax.evaluate"] * 2 + \
+        ["memonav_jax.train"] + ["memonav_jax.evaluate"] * 2
+    train = runner.commands[0]
+    assert "agent.variant=memonav" in train and "bc.updates=3" in train and "--resume" not in train
+    record = json.loads(exp.result_path("vgm", "test_2goal").read_text())
+    cfg = tiny_config()
+    assert record["training"]["env_steps"] == cfg.bc.num_envs * cfg.bc.clip_len * cfg.bc.updates + \
+        cfg.ppo.num_envs * cfg.ppo.rollout_len * cfg.ppo.updates + \
+        (cfg.dagger.num_envs * cfg.dagger.rollout_len * cfg.dagger.updates if "dagger" in cfg.run.stages else 0)
+
+    again = FakeRunner()
+    compare.run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_2goal"], again)
+    assert again.commands == []
+    exp.result_path("vgm", "test_2goal").unlink()
+    compare.run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_2goal"], again)
+    assert again.kinds() == ["memonav_jax.evaluate"]
+
+
+def test_an_unfinished_run_is_resumed(tmp_path):
+    exp = experiment(tmp_path)
+    (exp.run_dir("vgm") / "checkpoints").mkdir(parents=True)
+    runner = FakeRunner()
+    compare.run(exp, ["vgm"], ["test_1goal_hard"], runner)
+    assert "--resume" in runner.commands[0]
+
+
+def test_a_failed_training_stops_with_its_status_and_writes_no_result(tmp_path, capsys):
+    from memonav_jax.cli import ErrorExit
+
+    exp = experiment(tmp_path)
+    with pytest.raises(ErrorExit) as info:
+        compare.run(exp, ["vgm"], ["test_1goal_hard"], FakeRunner(train_status=3))
+    assert info.value.code == 3
+    assert "training vgm failed" in capsys.readouterr().err
+    assert not exp.result_path("vgm", "test_1goal_hard").exists()
+    assert not (exp.run_dir("vgm") / "done.json").exists()
+
+
+def test_table_has_one_row_per_model_with_intervals(tmp_path):
+    exp = experiment(tmp_path)
+    compare.run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_4goal"], FakeRunner())
+    text = (exp.out / "table.md").read_text()
+    lines = text.strip().splitlines()
+    assert len(lines) == 4 and lines[2].startswith("| memonav |") and lines[3].startswith("| vgm |")
+    assert "70.0 [69.0, 71.0]" in lines[2] and "50.0 [49.0, 51.0]" in lines[3]
+    assert lines[2].count("—") == 4  # 2- and 3-goal not evaluated
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--models", "memonav,alexnet"], "unknown ['alexnet']"),
+    (["--datasets", "test_9goal"], "no file data/episodes/test_9goal.json"),
+    (["--forget", "1.5"], "--forget must be in [0, 1)"),
+    (["--config", "configs/none.yaml"], "no file configs/none.yaml"),
+])
+def test_bad_arguments_are_refused(argv, message, capsys):
+    with pytest.raises(SystemExit) as info:
+        compare.main(["--out", "x", *argv])
+    assert info.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_quick_smoke_trains_and_evaluates_one_model(tmp_path):
+    """The real subprocesses on the tiniest config: one model, one dataset, two episodes."""
+    out = tmp_path / "cmp"
+    status = compare.main(["--config", "configs/quick.yaml", "--out", str(out), "--models", "vgm",
+                           "--datasets", "test_1goal_hard", "--limit", "2", *TINY, "run.stages=[bc]"])
+    assert status == 0, "compare failed"
+    result = json.loads((out / "vgm__test_1goal_hard.json").read_text())
+    assert result["datasets"]["test_1goal_hard"]["summary"]["episodes"] == 2
+    assert result["training"]["env_steps"] > 0
+    assert "| vgm |" in (out / "table.md").read_text()

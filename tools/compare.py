@@ -1,0 +1,225 @@
+"""The paper's comparison: every model trained by one recipe for one env-step budget, then tested.
+
+    python -m tools.compare --config configs/memonav.yaml --out results/compare \
+        [--models memonav,vgm,cnnlstm] [--datasets test_1goal_hard,test_2goal] [--limit N] \
+        [--table-only] [key=value ...]
+
+Each model is the recipe's config (`--config` plus the overrides given here, the same for every
+model) with the model's own agent settings (`MODELS`).  For each model, in `--out`:
+  runs/<model>/                 its training run (`python -m memonav_jax.train`); a run left
+                                unfinished is resumed, a finished one (runs/<model>/done.json) is kept;
+  <model>__<dataset>.json       its evaluation on data/episodes/<dataset>.json (sampled actions,
+                                actuation noise, forgetting p = --forget), with the commit, the
+                                env-step budget and the training wall clock; an existing file is
+                                not redone;
+  table.md                      SR / SPL on 1-goal and PR / PPL on 2-, 3-, 4-goal with 95 %
+                                intervals, one row per model, from whatever JSON exists.
+Models can be run one at a time (`--models vgm`); the table gathers them all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+from memonav_jax.cli import entry_point, error_exit, parse_with_overrides
+
+# name -> agent overrides on top of the recipe (paper Table 1 rows, Table 2 ablations, ours)
+MODELS: dict[str, tuple[str, ...]] = {
+    "memonav": ("agent.variant=memonav",),
+    "vgm": ("agent.variant=vgm",),
+    "cnnlstm": ("agent.variant=cnnlstm",),
+    "memonav_no_forgetting": ("agent.variant=memonav", "agent.forgetting=false"),
+    "memonav_no_ltm": ("agent.variant=memonav", "agent.ltm=none"),
+    "memonav_gcn": ("agent.variant=memonav", "agent.graph=gcn"),
+    "memonav_goal_match": ("agent.variant=memonav", "agent.goal_match=true"),
+}
+DATASETS = ("test_1goal_hard", "test_2goal", "test_3goal", "test_4goal")
+TABLE_COLUMNS = (("1-goal", "test_1goal_hard", "sr", "spl"), ("2-goal", "test_2goal", "pr", "ppl"),
+                 ("3-goal", "test_3goal", "pr", "ppl"), ("4-goal", "test_4goal", "pr", "ppl"))
+Runner = Callable[[list[str]], int]
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """Where the comparison lives and how each step is run."""
+
+    config: str
+    out: Path
+    overrides: tuple[str, ...] = ()
+    episodes_dir: Path = Path("data/episodes")
+    forget: float = 0.2
+    limit: int | None = None
+
+    def run_dir(self, model: str) -> Path:
+        return self.out / "runs" / model
+
+    def result_path(self, model: str, dataset: str) -> Path:
+        return self.out / f"{model}__{dataset}.json"
+
+    def train_command(self, model: str) -> list[str]:
+        run_dir = self.run_dir(model)
+        resume = ["--resume"] if (run_dir / "checkpoints").is_dir() else []
+        return [sys.executable, "-m", "memonav_jax.train", "--config", self.config, "--run-dir", str(run_dir),
+                *resume, *self.overrides, *MODELS[model]]
+
+    def evaluate_command(self, model: str, dataset: str, out: Path) -> list[str]:
+        limit = ["--limit", str(self.limit)] if self.limit else []
+        return [sys.executable, "-m", "memonav_jax.evaluate", "--checkpoint", str(self.run_dir(model)),
+                "--episodes", str(self.episodes_dir / f"{dataset}.json"), "--noise", "--forget", str(self.forget),
+                *limit, "--out", str(out)]
+
+
+def subprocess_runner(command: list[str]) -> int:
+    """Runs one command with this process's stdout/stderr; returns its exit status."""
+    print("$ " + " ".join(command), flush=True)
+    return subprocess.call(command)
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True,
+                                       stderr=subprocess.DEVNULL).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def env_steps_of(run_dir: Path) -> int:
+    """Env-steps a finished run trained on, from its resolved config (BC, DAgger, PPO stages)."""
+    from memonav_jax.config import load_config
+
+    cfg = load_config(str(run_dir / "config.yaml"))
+    per_update = {"bc": cfg.bc.num_envs * cfg.bc.clip_len, "ppo": cfg.ppo.num_envs * cfg.ppo.rollout_len}
+    updates = {"bc": cfg.bc.updates, "ppo": cfg.ppo.updates}
+    if hasattr(cfg, "dagger"):
+        per_update["dagger"] = cfg.dagger.num_envs * cfg.dagger.rollout_len
+        updates["dagger"] = cfg.dagger.updates
+    return int(sum(per_update[s] * updates[s] for s in cfg.run.stages if s in per_update))
+
+
+def train(exp: Experiment, model: str, runner: Runner) -> dict:
+    """Trains `model` unless its run is finished; returns its done.json record."""
+    done = exp.run_dir(model) / "done.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    start = time.time()
+    status = runner(exp.train_command(model))
+    if status != 0:
+        error_exit(f"training {model} failed with exit status {status}; fix it and run the same command "
+                   "again: the run resumes from its last checkpoint", status=status or 1)
+    record = {"model": model, "commit": git_commit(), "train_wall_s": round(time.time() - start, 1),
+              "env_steps": env_steps_of(exp.run_dir(model)), "agent_overrides": list(MODELS[model]),
+              "recipe": exp.config, "recipe_overrides": list(exp.overrides), "finished": time.strftime("%Y-%m-%d")}
+    done.write_text(json.dumps(record, indent=1))
+    return record
+
+
+def evaluate(exp: Experiment, model: str, dataset: str, training: dict, runner: Runner) -> None:
+    """Writes `<model>__<dataset>.json` unless it exists."""
+    path = exp.result_path(model, dataset)
+    if path.exists():
+        return
+    partial = path.with_suffix(".partial.json")
+    status = runner(exp.evaluate_command(model, dataset, partial))
+    if status != 0:
+        error_exit(f"evaluating {model} on {dataset} failed with exit status {status}", status=status or 1)
+    result = json.loads(partial.read_text())
+    result.update(model=model, dataset=dataset, training=training, evaluated_at_commit=git_commit())
+    path.write_text(json.dumps(result, indent=1))
+    partial.unlink()
+
+
+def dataset_summary(result: dict, dataset: str) -> dict:
+    """The summary block of `dataset` in an evaluation JSON."""
+    return result["datasets"][dataset]["summary"]
+
+
+def cell(summary: dict, key: str) -> str:
+    """`12.3 [10.1, 14.5]` (percent) for metric `key` of a summary."""
+    return f"{100 * summary[key]:.1f} [{100 * summary[key + '_lo']:.1f}, {100 * summary[key + '_hi']:.1f}]"
+
+
+def table(exp: Experiment, models: Sequence[str] = tuple(MODELS)) -> str:
+    """The markdown table (paper Table 1 layout) from every evaluation JSON in `exp.out`."""
+    head = "| model | env-steps | " + " | ".join(f"{name} {a.upper()} | {name} {b.upper()}"
+                                               for name, _, a, b in TABLE_COLUMNS) + " |"
+    rows = [head, "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))]
+    for model in models:
+        found = {d: json.loads(exp.result_path(model, d).read_text())
+                 for _, d, _, _ in TABLE_COLUMNS if exp.result_path(model, d).exists()}
+        if not found:
+            continue
+        steps = next(iter(found.values()))["training"]["env_steps"]
+        cells = []
+        for _, d, a, b in TABLE_COLUMNS:
+            s = dataset_summary(found[d], d) if d in found else None
+            cells += [cell(s, a), cell(s, b)] if s else ["—", "—"]
+        rows.append(f"| {model} | {steps / 1e6:.2f} M | " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def run(exp: Experiment, models: Sequence[str], datasets: Sequence[str], runner: Runner = subprocess_runner) -> str:
+    """Trains and evaluates what is missing, then writes and returns table.md."""
+    exp.out.mkdir(parents=True, exist_ok=True)
+    for model in models:
+        training = train(exp, model, runner)
+        for dataset in datasets:
+            evaluate(exp, model, dataset, training, runner)
+    text = table(exp)
+    (exp.out / "table.md").write_text(text)
+    return text
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(prog="python -m tools.compare", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 2)[2])
+    p.add_argument("--config", default="configs/memonav.yaml", help="the recipe every model is trained with")
+    p.add_argument("--out", required=True, help="output folder (runs, JSON per model and dataset, table.md)")
+    p.add_argument("--models", default=",".join(MODELS), help=f"comma-separated, from {', '.join(MODELS)}")
+    p.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated names in --episodes-dir")
+    p.add_argument("--episodes-dir", default="data/episodes", help="folder of the episode files")
+    p.add_argument("--forget", type=float, default=0.2, help="forgetting fraction p at test time (default 0.2)")
+    p.add_argument("--limit", type=int, help="evaluate only the first N episodes of each dataset")
+    p.add_argument("--table-only", action="store_true", help="only assemble table.md from the JSON present")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="recipe overrides, the same for every model")
+    args = parse_with_overrides(p, argv)
+    args.models = [m for m in args.models.split(",") if m]
+    unknown = [m for m in args.models if m not in MODELS]
+    if unknown:
+        p.error(f"--models: unknown {unknown}; choose from {', '.join(MODELS)}")
+    args.datasets = [d for d in args.datasets.split(",") if d]
+    missing = [d for d in args.datasets if not (Path(args.episodes_dir) / f"{d}.json").is_file()]
+    if missing and not args.table_only:
+        p.error(f"--datasets: no file {', '.join(str(Path(args.episodes_dir) / (d + '.json')) for d in missing)}")
+    if args.limit is not None and args.limit <= 0:
+        p.error(f"--limit must be positive, got {args.limit}")
+    if not 0.0 <= args.forget < 1.0:
+        p.error(f"--forget must be in [0, 1), got {args.forget}")
+    if not os.path.isfile(args.config):
+        p.error(f"--config: no file {args.config}")
+    return args
+
+
+@entry_point
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    exp = Experiment(config=args.config, out=Path(args.out), overrides=tuple(args.overrides),
+                     episodes_dir=Path(args.episodes_dir), forget=args.forget, limit=args.limit)
+    text = table(exp) if args.table_only else run(exp, args.models, args.datasets)
+    if args.table_only:
+        exp.out.mkdir(parents=True, exist_ok=True)
+        (exp.out / "table.md").write_text(text)
+    print(text, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
