@@ -1,12 +1,15 @@
 """`python -m memonav_jax.export --checkpoint RUN_DIR --out EXPORT_DIR`: a portable policy step.
 
-Writes three artefacts:
+Writes four artefacts:
   policy_step.stablehlo  serialized `jax.export` of
       step(params, obs, state, episode_start, goal_changed) -> (logits, value, new_state)
       with a symbolic batch size `b` (F_loc, memory update, network and forgetting inside);
   params.npz             every parameter array, keyed by its '/'-joined pytree path;
-  manifest.json          format version, config, input/output shapes, sha256 of both files.
-`memonav_jax.exported.load(EXPORT_DIR)` runs it without building any Flax module.
+  initial_state.npz      the one-env recurrent state at an episode start;
+  manifest.json          format version, config, the input spec (name, dtype, shape with "b" for
+                         the batch) of every input, state keys, sha256 of the other three files.
+`memonav_jax.exported.load(EXPORT_DIR)` runs it without building any Flax module; the format is
+defined there.
 """
 
 from __future__ import annotations
@@ -24,11 +27,8 @@ from flax import serialization, traverse_util
 
 from memonav_jax import __version__, configlib
 from memonav_jax.agent import policy
+from memonav_jax.exported import ARTEFACTS, BATCH, FORMAT, FORMAT_VERSION, OBS_KEYS, describe_inputs
 
-FORMAT = "memonav_jax.exported_policy"
-FORMAT_VERSION = 1
-OBS_KEYS = ("rgb", "depth", "goal_rgb", "goal_depth")
-ARTEFACTS = ("policy_step.stablehlo", "params.npz", "initial_state.npz")
 
 
 def obs_specs(batch, height: int, width: int) -> dict:
@@ -65,12 +65,13 @@ def export_policy(actor, variables, loc_variables, height: int, width: int, out_
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     params = {"policy": variables, "loc": loc_variables}
-    (b,) = jax.export.symbolic_shape("b")
+    (b,) = jax.export.symbolic_shape(BATCH)
     batched = lambda x: jax.ShapeDtypeStruct((b, *x.shape[1:]), x.dtype)
     state_spec = jax.tree_util.tree_map(batched, state_template(actor.cfg))
     flag = jax.ShapeDtypeStruct((b,), jnp.bool_)
     param_spec = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params)
-    exported = jax.export.export(jax.jit(make_step_fn(actor)))(param_spec, obs_specs(b, height, width), state_spec, flag, flag)
+    obs_spec = obs_specs(b, height, width)
+    exported = jax.export.export(jax.jit(make_step_fn(actor)))(param_spec, obs_spec, state_spec, flag, flag)
     blob = exported.serialize()
     (out_dir / "policy_step.stablehlo").write_bytes(blob)
     write_tree(out_dir / "params.npz", params)
@@ -78,6 +79,7 @@ def export_policy(actor, variables, loc_variables, height: int, width: int, out_
     manifest = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "memonav_jax_version": __version__,
         "config": config, "observation": {"height": height, "width": width, "keys": list(OBS_KEYS)},
+        "inputs": describe_inputs(obs_spec, state_spec, flag),
         "state_keys": sorted("/".join(k) for k in traverse_util.flatten_dict(state_template(actor.cfg))),
         "num_actions": int(actor.cfg.num_actions),
         "sha256": {name: sha256(out_dir / name) for name in ARTEFACTS},

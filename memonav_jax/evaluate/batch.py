@@ -2,32 +2,48 @@
 
 Each env starts on its own episode (`NavEnv.reset_to`), auto-reset is off, and the first `done`
 of each env latches that episode's measures; the whole episode loop is one `lax.scan` of
-`max_steps` steps.  Datasets larger than `chunk` episodes run chunk by chunk.
+`max_steps` steps.  Datasets larger than `chunk` episodes run chunk by chunk.  The metrics come
+from `metrics.episode_metrics` of the latched goals, path length and steps; the STOP diagnostics
+(`metrics.tally_stops`) are summed in the scan carry and summarised by `stop_summary`.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from memonav_jax.acting.actor import Actor, RolloutCarry
 from memonav_jax.agent import memory as graph_memory
 from memonav_jax.agent import policy
-from memonav_jax.env.navenv import EnvParams
+from memonav_jax.env import metrics
+from memonav_jax.env.navenv import STOP, EnvParams
 
-MEASURES = ("episode/success", "episode/spl", "episode/progress", "episode/ppl", "episode/reference_ppl",
-            "episode/goals_reached", "episode/path_length", "episode/steps")
+RESULT_NAMES = {"success": "sr", "spl": "spl", "progress": "pr", "ppl": "ppl", "reference_ppl": "reference_ppl",
+                "goals_reached": "goals_reached", "path_length": "path_length", "steps": "steps"}
+
+LATCHED = ("episode/goals_reached", "episode/path_length", "episode/steps")
+STOP_FIELDS = ("calls", "hits", "came_within", "stopped_within", "bucket_steps", "bucket_p_stop", "bucket_stops")
 
 
 @struct.dataclass
-class EpisodeRecord:
-    """Per-episode results (leading axis E): the `MEASURES`, plus node counts at the end."""
+class EpisodeResult:
+    """Per-episode results (leading axis E) of `run_episodes`.
+
+    measures: the `LATCHED` env measures at the episode's first `done` (the metrics are computed from
+      them by `metrics.episode_metrics`).  nodes / forgotten: memory node counts at the end.
+    stops: `metrics.StopTally` of the episode's steps.  ended_by_stop: (E,) bool, the episode ended
+      by a STOP; stop_distance: (E,) geodesic metres to the current goal at that STOP (0 otherwise).
+    """
 
     measures: dict
     nodes: jnp.ndarray
     forgotten: jnp.ndarray
     done: jnp.ndarray
+    stops: metrics.StopTally
+    ended_by_stop: jnp.ndarray
+    stop_distance: jnp.ndarray
 
 
 def episode_keys(key, episode_ids):
@@ -44,39 +60,48 @@ def step_keys(run_keys, k_net, t):
 
 
 def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, episode_ids, key,
-                 greedy: bool = False, forgetting: bool | None = None) -> EpisodeRecord:
-    """Plays pool episodes `episode_ids` (E,) to the end (or max_steps). Returns `EpisodeRecord` (E).
+                 greedy: bool = False, forgetting: bool | None = None) -> EpisodeResult:
+    """Plays pool episodes `episode_ids` (E,) to the end (or max_steps). Returns `EpisodeResult` (E).
 
     Each episode's randomness (actuation noise, sampled actions) comes from `key` folded with its
     pool index, so its result does not depend on which other episodes share its batch (the chunk
     size, the device count); the random_node LTM ablation still draws from one key per step.
+    STOP diagnostics are summed in the scan carry (no per-step storage).
     """
     env = actor.env
     num = episode_ids.shape[0]
     reset_keys, run_keys, k_net = episode_keys(key, episode_ids)
     env_state = jax.vmap(env.reset_to, in_axes=(None, 0, 0))(env_params, episode_ids, reset_keys)
     carry = RolloutCarry(env_state, policy.initial_agent_state(actor.cfg, num))
-    record = EpisodeRecord(
-        measures={k: jnp.zeros(num, env_state.info[k].dtype) for k in MEASURES},
-        nodes=jnp.zeros(num, jnp.int32), forgotten=jnp.zeros(num, jnp.int32), done=jnp.zeros(num, bool),
+    zeros = jnp.zeros(num, jnp.int32)
+    record = EpisodeResult(
+        measures={k: jnp.zeros(num, env_state.info[k].dtype) for k in LATCHED}, nodes=zeros, forgotten=zeros,
+        done=jnp.zeros(num, bool), stops=metrics.empty_stop_tally(num), ended_by_stop=jnp.zeros(num, bool),
+        stop_distance=jnp.zeros(num, jnp.float32),
     )
-
     table = actor.goal_table(variables, env_params, env.config.max_steps, num)
 
     def body(state, t):
         c, rec = state
         net_key, sample_keys = step_keys(run_keys, k_net, t)
-        action, _, _, _, _, agent_state = actor.act(variables, loc_variables, c, net_key, greedy=greedy,
-                                                    forgetting=forgetting, goal_table=table, sample_keys=sample_keys)
+        action, _, _, _, out, agent_state = actor.act(variables, loc_variables, c, net_key, greedy=greedy,
+                                                      forgetting=forgetting, goal_table=table, sample_keys=sample_keys)
         nxt = jax.vmap(env.step, in_axes=(None, 0, 0, None))(env_params, c.env_state, action, False)
-        first = nxt.done & ~rec.done
+        running = ~rec.done
+        first = nxt.done & running
+        stopped = action == STOP
+        distance = c.env_state.episode.distance  # to the current goal, where the action was chosen
         latch = lambda new, old: jnp.where(first, new, old)
         mem = agent_state.memory
-        rec = EpisodeRecord(
-            measures={k2: latch(nxt.info[k2], rec.measures[k2]) for k2 in MEASURES},
+        rec = EpisodeResult(
+            measures={k2: latch(nxt.info[k2], rec.measures[k2]) for k2 in LATCHED},
             nodes=latch(jax.vmap(graph_memory.num_nodes)(mem), rec.nodes),
             forgotten=latch(jax.vmap(graph_memory.num_forgotten)(mem), rec.forgotten),
             done=rec.done | nxt.done,
+            stops=metrics.tally_stops(rec.stops, jax.nn.softmax(out.logits, axis=-1)[:, STOP], stopped, distance,
+                                      env.config.success_distance, running),
+            ended_by_stop=rec.ended_by_stop | (first & stopped),
+            stop_distance=jnp.where(first & stopped, distance, rec.stop_distance),
         )
         return (RolloutCarry(nxt, agent_state), rec), None
 
@@ -86,15 +111,17 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
 
 def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams, key, chunk: int = 1024,
                   greedy: bool = False, forgetting: bool | None = None, progress=None, mesh=None) -> dict:
-    """Runs every episode of `env_params.pool`; returns numpy per-episode arrays keyed by measure name.
+    """Runs every episode of `env_params.pool`; returns numpy per-episode arrays (leading axis P).
+
+    Keys: the `RESULT_NAMES` (metrics of `metrics.episode_metrics`), nodes, forgotten,
+    ended_by_stop, stop_distance and "stop_" + each `STOP_FIELDS` of the episode's `StopTally`
+    (see `stop_summary`).
 
     Episodes run `chunk` at a time (the last chunk is padded with repeats of its last episode, so
     one compilation serves every chunk).  With a `data` mesh the chunk's envs are sharded over
     its devices (`chunk` is rounded up to a multiple of the device count).  `progress`, if given,
     is called with the number of episodes finished after each chunk.
     """
-    import numpy as np
-
     from memonav_jax import parallel
 
     total = env_params.num_episodes
@@ -113,7 +140,30 @@ def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams,
         parts.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:count], jax.device_get(rec)))
         if progress is not None:
             progress(count)
-    out = {k.split("/")[1]: np.concatenate([p.measures[k] for p in parts]) for k in MEASURES}
-    out["nodes"] = np.concatenate([p.nodes for p in parts])
-    out["forgotten"] = np.concatenate([p.forgotten for p in parts])
+    cat = lambda get: np.concatenate([get(p) for p in parts])
+    pool = jax.device_get(env_params.pool)
+    batch = metrics.EpisodeBatch(
+        num_goals=np.asarray(pool.num_goals), goals_reached=cat(lambda p: p.measures["episode/goals_reached"]),
+        path_length=cat(lambda p: p.measures["episode/path_length"]).astype(np.float64),
+        leg_lengths=np.asarray(pool.leg_geodesic, np.float64), steps=cat(lambda p: p.measures["episode/steps"]))
+    scores = metrics.episode_metrics(batch)
+    out = {name: scores[key] for name, key in RESULT_NAMES.items()}
+    out.update(nodes=cat(lambda p: p.nodes), forgotten=cat(lambda p: p.forgotten),
+               ended_by_stop=cat(lambda p: p.ended_by_stop), stop_distance=cat(lambda p: p.stop_distance))
+    out.update({f"stop_{name}": cat(lambda p: getattr(p.stops, name)) for name in STOP_FIELDS})
     return out
+
+
+def stop_summary(results: dict) -> dict:
+    """The evaluation's STOP diagnostics from `evaluate_pool` results: `metrics.stop_summary` over
+    every episode (stop distances of the episodes that ended by STOP), as JSON numbers; a ratio
+    whose count is 0 is None."""
+    tally = metrics.StopTally(**{name: results[f"stop_{name}"] for name in STOP_FIELDS})
+    summary = metrics.stop_summary(tally, results["stop_distance"], results["ended_by_stop"])
+    counts = {"stop/precision": "stop/calls", "stop/recall": "stop/near", "stop/distance_mean": "stop/stops",
+              **{f"stop/distance_p{q}": "stop/stops" for q in metrics.STOP_PERCENTILES}}
+    for bucket in metrics.DISTANCE_BUCKETS:
+        counts[f"stop/p_stop_{bucket}"] = counts[f"stop/freq_{bucket}"] = f"stop/steps_{bucket}"
+    return {key: (None if key in counts and int(summary[counts[key]]) == 0
+                  else int(value) if key in counts.values() else float(value))
+            for key, value in summary.items()}

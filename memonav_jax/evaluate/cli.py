@@ -2,8 +2,10 @@
 
 Evaluates every episode of each dataset in parallel (chunked), the episode loop jitted, and
 writes per-dataset metrics (SR, SPL, PR, PPL and the reference code's PPL, with 95 % confidence
-intervals, mean steps, nodes and forgotten nodes) plus per-episode records; prints a markdown
-table (one row per dataset).  The same --seed gives the same numbers.
+intervals, mean steps, nodes and forgotten nodes; the STOP diagnostics "stop/..." of
+`evaluate.batch.stop_summary`: STOP precision and recall, P(STOP) by distance to the goal, the
+distance at which episodes stop) plus per-episode records; prints two markdown tables (navigation
+metrics, STOP diagnostics; one row per dataset).  The same --seed gives the same numbers.
 """
 
 from __future__ import annotations
@@ -65,7 +67,7 @@ def evaluate_dataset(actor, variables, loc_variables, path: str, seed: int, chun
                      greedy: bool, limit: int | None = None, mesh=None) -> tuple[dict, list[dict]]:
     """(summary, per-episode records) of one dataset file (its first `limit` episodes if given)."""
     from memonav_jax import world
-    from memonav_jax.evaluate.batch import evaluate_pool
+    from memonav_jax.evaluate.batch import evaluate_pool, stop_summary
 
     actor = world.dataset_actor(actor, path)  # the file's scenes, whatever the training config's
     eps, params = world.dataset_params(actor.env, path, limit=limit)
@@ -80,9 +82,11 @@ def evaluate_dataset(actor, variables, loc_variables, path: str, seed: int, chun
     summary = metrics.summarise(batch)
     summary["nodes"] = float(res["nodes"].mean())
     summary["forgotten_nodes"] = float(res["forgotten"].mean())
+    summary.update(stop_summary(res))
     per_episode = [{"episode_id": str(e.episode_id), "scene_id": int(e.scene_id),
                     **{k: float(res[k][i]) for k in ("success", "spl", "progress", "ppl", "reference_ppl",
-                                                      "path_length", "steps", "nodes", "forgotten")}}
+                                                      "path_length", "steps", "nodes", "forgotten")},
+                    "stop_distance": float(res["stop_distance"][i]) if res["ended_by_stop"][i] else None}
                    for i, e in enumerate(eps)]
     return summary, per_episode
 
@@ -117,7 +121,8 @@ def main(argv=None) -> int:
            "forget": cfg.agent.forget_fraction if cfg.agent.forgetting else 0.0, "datasets": results}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1))
-    print(metrics.markdown_table({name: r["summary"] for name, r in results.items()}))
+    summaries = {name: r["summary"] for name, r in results.items()}
+    print(metrics.markdown_table(summaries) + "\n\n" + metrics.stop_markdown_table(summaries))
     return 0
 
 

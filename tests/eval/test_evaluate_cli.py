@@ -29,6 +29,9 @@ def test_evaluate_cli_writes_metrics_and_table_reproducibly(fake_run, tmp_path, 
     assert {"sr", "spl", "pr", "ppl", "reference_ppl", "sr_lo", "sr_hi", "steps", "nodes", "forgotten_nodes"} <= set(summary)
     assert len(first["datasets"]["val_easy"]["episodes"]) == 2
     assert summary["steps"] == MAX_STEPS  # the walking policy never stops
+    assert summary["stop/calls"] == 0 and summary["stop/precision"] is None and summary["stop/stops"] == 0
+    assert sum(summary[f"stop/steps_{b}"] for b in ("lt_0.5m", "0.5_1m", "1_2m", "gt_2m")) == 2 * MAX_STEPS
+    assert "STOP precision" in table and "| val_easy | – |" in table
     assert first["datasets"] == second["datasets"]
 
 

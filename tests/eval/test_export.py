@@ -74,6 +74,66 @@ def test_manifest_describes_the_export(trained):
 
 
 @pytest.mark.slow
+def test_manifest_carries_the_input_spec(trained):
+    cfg, _, _, _, out = trained
+    manifest = json.loads((out / "manifest.json").read_text())
+    inputs = {item["name"]: (item["dtype"], item["shape"]) for item in manifest["inputs"]}
+    h, w = cfg.env.panorama.height, cfg.env.panorama.width
+    assert inputs["obs/rgb"] == ("uint8", ["b", h, w, 3]) and inputs["obs/goal_rgb"] == ("uint8", ["b", h, w, 3])
+    assert inputs["obs/depth"] == ("float32", ["b", h, w, 1]) and inputs["obs/goal_depth"] == ("float32", ["b", h, w, 1])
+    assert inputs["episode_start"] == ("bool", ["b"]) and inputs["goal_changed"] == ("bool", ["b"])
+    assert inputs["state/prev_action"] == ("int32", ["b"])
+    assert sorted(k[len("state/"):] for k in inputs if k.startswith("state/")) == manifest["state_keys"]
+
+
+def bad_inputs(cfg, loaded):
+    """(description, obs, state, episode_start) cases with one wrong input, and the error's words."""
+    obs, state, flag = observations(cfg, 2, 0), loaded.initial_state(2), jnp.zeros((2,), bool)
+    h, w = cfg.env.panorama.height, cfg.env.panorama.width
+    return [
+        (dict(obs, rgb=obs["rgb"].astype(jnp.float32)), state, flag,
+         rf"input obs/rgb: expected uint8 \(b, {h}, {w}, 3\) with b = the batch size 2, got float32 \(2, {h}, {w}, 3\)"),
+        (dict(obs, depth=obs["depth"][:, :, :-1]), state, flag,
+         rf"input obs/depth: expected float32 \(b, {h}, {w}, 1\).*got float32 \(2, {h}, {w - 1}, 1\)"),
+        (obs, state, jnp.zeros((3,), bool), r"input episode_start: expected bool \(b\) with b = the batch size 2"),
+        (obs, dict(state, prev_action=state["prev_action"].astype(jnp.float32)), flag,
+         r"input state/prev_action: expected int32 \(b\).*got float32"),
+        ({k: v for k, v in obs.items() if k != "goal_depth"}, state, flag, r"obs has no \['goal_depth'\]"),
+        (obs, {k: v for k, v in state.items() if k != "prev_action"}, flag, r"missing \['state/prev_action'\]"),
+    ]
+
+
+def test_wrong_inputs_get_a_clear_error(trained):
+    cfg, _, _, _, out = trained
+    loaded = exported.load(out)
+    for obs, state, flag, message in bad_inputs(cfg, loaded):
+        with pytest.raises(exported.ExportInputError, match=message):
+            loaded.step(obs, state, flag, jnp.zeros((2,), bool))
+    assert loaded.compiled_batch_sizes == []  # refused before compiling
+
+
+def test_step_compiles_once_per_batch_size(trained):
+    from jax._src.dispatch import BACKEND_COMPILE_EVENT
+
+    cfg, _, _, _, out = trained
+    loaded = exported.load(out)
+    inputs = {b: (observations(cfg, b, 1), loaded.initial_state(b), jnp.zeros((b,), bool)) for b in (2, 3)}
+    compiles = []
+    listener = lambda event, *_, **__: compiles.append(event) if event == BACKEND_COMPILE_EVENT else None
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        counts = []
+        for b in (2, 2, 3, 2):
+            obs, state, flag = inputs[b]
+            _, _, state = loaded.step(obs, state, flag, flag)
+            loaded.step(obs, state, flag, flag)  # the state a step returns is accepted as it is
+            counts.append(len(compiles))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert counts[0] >= 1 and counts[1] == counts[0] and counts[2] > counts[1] and counts[3] == counts[2]
+    assert loaded.compiled_batch_sizes == [2, 3]
+
+
 def test_altered_or_missing_artefacts_are_refused(trained, tmp_path):
     import shutil
 

@@ -1,0 +1,85 @@
+"""Batch evaluation: metrics from env/metrics.py, and the STOP diagnostics of two policies whose
+behaviour is known (always STOP, never STOP), computed by hand from the episodes' start distances."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from memonav_jax import world
+from memonav_jax.acting.actor import Actor
+from memonav_jax.env import metrics
+from memonav_jax.evaluate import batch
+from memonav_jax.train import job
+from tests.helpers import tiny_config
+
+EPISODES = 6
+pytestmark = pytest.mark.slow  # two jitted evaluations of 8 steps: about a minute on 2 cores
+
+
+def with_stop_bias(variables, bias: float):
+    """The variables with the STOP logit's bias set to `bias` (±30: always or never STOP)."""
+    params = jax.tree_util.tree_map(lambda x: x, variables["params"])
+    params["actor"]["bias"] = jnp.array([bias, 0.0, 0.0, 0.0], jnp.float32)
+    return {**variables, "params": params}
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = tiny_config("env.max_steps=8")
+    env = world.make_env(cfg)
+    actor = Actor(env, cfg.agent)
+    params = world.episode_params(env, world.scene_bank(cfg, "val"), "1goal_easy", EPISODES, seed=3)
+    variables = job.fresh_policy(cfg, jax.random.PRNGKey(0))
+    loc = job.fresh_loc(actor, cfg, jax.random.PRNGKey(1))
+    run = lambda bias: batch.evaluate_pool(actor, with_stop_bias(variables, bias), loc, params,
+                                           jax.random.PRNGKey(2), chunk=4, greedy=True)
+    ids = jnp.arange(EPISODES)
+    start = jax.vmap(env.reset_to, in_axes=(None, 0, 0))(params, ids, jax.random.split(jax.random.PRNGKey(0), EPISODES))
+    return dict(cfg=cfg, params=params, stopping=run(30.0), walking=run(-30.0),
+                start_distance=np.asarray(start.episode.distance, np.float64))
+
+
+def test_metrics_are_the_metrics_module_on_the_latched_measures(setup):
+    res, pool = setup["walking"], jax.device_get(setup["params"].pool)
+    scores = metrics.episode_metrics(metrics.EpisodeBatch(
+        num_goals=np.asarray(pool.num_goals), goals_reached=res["goals_reached"], path_length=res["path_length"],
+        leg_lengths=np.asarray(pool.leg_geodesic), steps=res["steps"]))
+    for name, key in batch.RESULT_NAMES.items():
+        np.testing.assert_allclose(res[name], scores[key], err_msg=name)
+
+
+def test_always_stop_diagnostics_by_hand(setup):
+    # every episode calls STOP once, at step 0, where it stands: at its start distance d0
+    res, d0, radius = setup["stopping"], setup["start_distance"], setup["cfg"].env.success_distance
+    assert res["steps"].tolist() == [1] * EPISODES and res["ended_by_stop"].all()
+    np.testing.assert_allclose(res["stop_distance"], d0, rtol=1e-6)
+    out = batch.stop_summary(res)
+    near = d0 < radius
+    assert out["stop/calls"] == EPISODES and out["stop/near"] == near.sum()
+    assert out["stop/precision"] == pytest.approx(near.mean())
+    assert out["stop/recall"] == (1.0 if near.any() else None)
+    steps = np.histogram(d0, bins=[0, 0.5, 1, 2, np.inf])[0]
+    for bucket, count in zip(metrics.DISTANCE_BUCKETS, steps):
+        assert out[f"stop/steps_{bucket}"] == count
+        expected = None if count == 0 else 1.0
+        assert out[f"stop/freq_{bucket}"] == expected
+        assert out[f"stop/p_stop_{bucket}"] == (None if count == 0 else pytest.approx(1.0))
+    assert out["stop/stops"] == EPISODES and out["stop/distance_mean"] == pytest.approx(d0.mean(), rel=1e-5)
+    for q in metrics.STOP_PERCENTILES:
+        assert out[f"stop/distance_p{q}"] == pytest.approx(np.percentile(d0, q), rel=1e-5)
+
+
+def test_never_stop_diagnostics(setup):
+    res = setup["walking"]
+    out = batch.stop_summary(res)
+    assert out["stop/calls"] == 0 and out["stop/precision"] is None and not res["ended_by_stop"].any()
+    assert out["stop/stops"] == 0 and out["stop/distance_p50"] is None
+    # every step of every episode falls in one bucket; P(STOP) = e^-30 / (e^-30 + 3) ≈ 0 there
+    assert sum(out[f"stop/steps_{b}"] for b in metrics.DISTANCE_BUCKETS) == res["steps"].sum()
+    assert all(out[f"stop/p_stop_{b}"] in (None, pytest.approx(0.0, abs=1e-9)) for b in metrics.DISTANCE_BUCKETS)
+    assert out["stop/recall"] == (None if out["stop/near"] == 0 else 0.0)
+    table = metrics.stop_markdown_table({"walk": out})
+    assert table.splitlines()[-1].startswith("| walk | – | ")
