@@ -2,6 +2,9 @@
 
     python tools/plot_curves.py RUN_DIR/metrics.jsonl --out docs/figures/memonav_curve.png
     python tools/plot_curves.py metrics.jsonl --out curve.png --metrics bc/accuracy train/success
+    python tools/plot_curves.py metrics.jsonl --out stop.png --metrics stop/p_stop_ acc/
+
+A --metrics entry ending in "/" or "_" is a prefix: one panel holds every key that starts with it.
 
 Env-steps on the x axis are reconstructed from the run's RUN_DIR/config.yaml when given with
 --config (else the global update step is used): BC counts num_envs × clip_len per update, PPO
@@ -58,24 +61,45 @@ def env_steps(rows: list[dict], layout: dict[str, tuple[int, int]]) -> list[floa
     return out
 
 
+def is_prefix(entry: str) -> bool:
+    """A --metrics entry that names a group of keys ("stop/", "stop/p_stop_") rather than one key."""
+    return entry.endswith(("/", "_"))
+
+
+def panels(rows: list[dict], metrics: list[str]) -> dict[str, list[str]]:
+    """{panel title: keys drawn in it}: an exact key is its own panel, a prefix entry one panel of
+    every key with that prefix (sorted); entries matching no key are left out."""
+    keys = sorted({k for r in rows for k in r if k != "step"})
+    out = {}
+    for entry in metrics:
+        matched = [k for k in keys if k.startswith(entry)] if is_prefix(entry) else [k for k in keys if k == entry]
+        if matched:
+            out[entry] = matched
+    return out
+
+
 def plot(rows: list[dict], metrics: list[str], out: Path, layout: dict[str, tuple[int, int]]) -> list[str]:
-    """Writes the figure; returns the metrics plotted."""
+    """Writes the figure; returns the --metrics entries plotted (one panel each)."""
     x = env_steps(rows, layout)
-    present = [m for m in metrics if any(m in r for r in rows)]
-    if not present:
+    groups = panels(rows, metrics)
+    if not groups:
         raise ValueError(f"none of {metrics} is in the metrics file")
-    fig, axes = plt.subplots(len(present), 1, figsize=(7, 2.2 * len(present)), squeeze=False, sharex=True)
-    for ax, name in zip(axes[:, 0], present):
-        pts = [(xi, r[name]) for xi, r in zip(x, rows) if name in r]
-        ax.plot([p[0] / 1e6 for p in pts], [p[1] for p in pts], marker="." if len(pts) < 40 else None)
-        ax.set_ylabel(name, fontsize=8)
+    fig, axes = plt.subplots(len(groups), 1, figsize=(7, 2.2 * len(groups)), squeeze=False, sharex=True)
+    for ax, (title, names) in zip(axes[:, 0], groups.items()):
+        for name in names:
+            pts = [(xi, r[name]) for xi, r in zip(x, rows) if name in r]
+            ax.plot([p[0] / 1e6 for p in pts], [p[1] for p in pts], marker="." if len(pts) < 40 else None,
+                    label=name[len(title):] if len(names) > 1 else None)
+        if len(names) > 1:
+            ax.legend(fontsize=7, ncol=2)
+        ax.set_ylabel(title, fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("env-steps (millions, BC + PPO)")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
-    return present
+    return list(groups)
 
 
 def stage_layout(config_path: Path | None) -> dict[str, tuple[int, int]]:
@@ -102,7 +126,9 @@ def main(argv=None) -> int:
     p.add_argument("metrics_file", type=Path)
     p.add_argument("--out", type=Path, required=True, help="PNG to write")
     p.add_argument("--config", type=Path, help="the run's config.yaml (env-steps per update)")
-    p.add_argument("--metrics", nargs="+", default=list(DEFAULT_METRICS))
+    p.add_argument("--metrics", nargs="+", default=list(DEFAULT_METRICS),
+                   help='keys to plot, one panel each; an entry ending in "/" or "_" plots every key with that '
+                        'prefix in one panel (e.g. stop/p_stop_)')
     args = p.parse_args(argv)
     try:
         rows = read_metrics(args.metrics_file)

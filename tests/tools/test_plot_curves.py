@@ -53,3 +53,19 @@ def test_a_step_logged_twice_keeps_its_last_record(tmp_path):
     path.write_text('{"step": 1, "bc/accuracy": 0.1}\n{"step": 2, "bc/accuracy": 0.2}\n'
                     '{"step": 2, "bc/accuracy": 0.3}\n{"step": 3, "bc/accuracy": 0.4}\n')
     assert [r["bc/accuracy"] for r in plot_curves.read_metrics(path)] == [0.1, 0.3, 0.4]
+
+
+def test_a_prefix_plots_every_key_of_its_group_in_one_panel(tmp_path, capsys):
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"step": 1, "stop/p_stop_lt_0.5m": 0.1, "stop/p_stop_gt_2m": 0.3, "stop/precision": 0.2}\n'
+                    '{"step": 2, "stop/p_stop_lt_0.5m": 0.4, "stop/p_stop_gt_2m": 0.2, "acc/stop": 0.5}\n')
+    rows = plot_curves.read_metrics(path)
+    assert plot_curves.panels(rows, ["stop/p_stop_", "acc/stop", "stop/", "eval/"]) == {
+        "stop/p_stop_": ["stop/p_stop_gt_2m", "stop/p_stop_lt_0.5m"], "acc/stop": ["acc/stop"],
+        "stop/": ["stop/p_stop_gt_2m", "stop/p_stop_lt_0.5m", "stop/precision"]}
+    assert plot_curves.panels(rows, ["stop/p_stop"]) == {}  # no "/" or "_" at the end: an exact key
+    out = tmp_path / "stop.png"
+    assert plot_curves.main([str(path), "--out", str(out), "--metrics", "stop/", "acc/", "eval/"]) == 0
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    assert "(stop/, acc/); not in the file: eval/" in capsys.readouterr().out
+
