@@ -157,10 +157,14 @@ def distance_fields_reference(free, goal_cells, graph: csr_matrix | None = None,
 
 # -- lookup at continuous positions -------------------------------------------------------------
 def _nearest_finite_cell(field: jnp.ndarray, xy: jnp.ndarray) -> jnp.ndarray:
-    """Value of the finite cell nearest to `xy` among the 3×3 cells around its cell, else inf."""
+    """Value of the finite cell nearest to `xy` among the 5×5 cells around its cell, else inf.
+
+    Two cells each way: the agent's centre can stop about 0.19 m from an obstacle, while free
+    cell centres keep `occupancy.NAVIGATION_RADIUS` (0.269 m), so the nearest free centre may be
+    two cells away."""
     g0, g1 = field.shape
     base = jnp.floor(xy / GRID_CELL).astype(jnp.int32)
-    offsets = jnp.array([(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)], jnp.int32)
+    offsets = jnp.array([(a, b) for a in range(-2, 3) for b in range(-2, 3)], jnp.int32)
     cells = base + offsets
     inside = (cells[:, 0] >= 0) & (cells[:, 0] < g0) & (cells[:, 1] >= 0) & (cells[:, 1] < g1)
     values = field[jnp.clip(cells[:, 0], 0, g0 - 1), jnp.clip(cells[:, 1], 0, g1 - 1)]
@@ -176,7 +180,7 @@ def distance_at(field, xy) -> jnp.ndarray:
     field: (G0, G1) float (float16 pool fields are fine), inf where blocked.  xy: (2,) metres.
     Bilinear interpolation between the four surrounding cell centres, skipping inf corners and
     renormalising the remaining weights; when no finite corner has weight, the value of the
-    nearest finite cell among the 3×3 around xy's cell; inf if there is none (off the grid or deep
+    nearest finite cell among the 5×5 around xy's cell; inf if there is none (off the grid or deep
     inside an obstacle).  Returns () float32.
     """
     field = jnp.asarray(field).astype(jnp.float32)

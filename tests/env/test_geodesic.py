@@ -155,7 +155,7 @@ def test_distance_at_skips_inf_corners_and_falls_back():
 
 
 def test_distance_at_stays_finite_near_walls(room):
-    """The agent centre may sit 2 cm closer to an obstacle than the grid's 0.18 m allows."""
+    """The agent centre may stop about 0.19 m from an obstacle (free cells keep 0.269 m); 0.16 m here."""
     field = geodesic.distance_fields_reference(room.free, np.argwhere(np.asarray(room.free))[:1])[0]
     gap = 0.16  # agent centre to obstacle surface
     ys = np.linspace(0.3, 5.7, 30)
