@@ -13,17 +13,11 @@ from memonav_jax.acting.actor import Actor
 from memonav_jax.env import metrics
 from memonav_jax.evaluate import batch
 from memonav_jax.train import job
+from tests.eval.test_trajectory import with_stop_bias
 from tests.helpers import tiny_config
 
 EPISODES = 6
 pytestmark = pytest.mark.slow  # two jitted evaluations of 8 steps: about a minute on 2 cores
-
-
-def with_stop_bias(variables, bias: float):
-    """The variables with the STOP logit's bias set to `bias` (±30: always or never STOP)."""
-    params = jax.tree_util.tree_map(lambda x: x, variables["params"])
-    params["actor"]["bias"] = jnp.array([bias, 0.0, 0.0, 0.0], jnp.float32)
-    return {**variables, "params": params}
 
 
 @pytest.fixture(scope="module")
