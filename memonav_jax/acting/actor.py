@@ -16,6 +16,7 @@ from flax import struct
 
 from memonav_jax import parallel
 from memonav_jax.acting import goal_cache
+from memonav_jax.acting import replay as replay_lib
 from memonav_jax.agent import policy
 from memonav_jax.agent.agent_config import AgentConfig
 from memonav_jax.agent.encoders import LocalizationEncoder, RunningMeanAndVar, encoder_input
@@ -105,8 +106,14 @@ class Actor:
         agent_state = self.shard(policy.initial_agent_state(self.cfg, num_envs))
         return RolloutCarry(env_state=self.reset(env_params, key, num_envs), agent_state=agent_state)
 
-    def env_step(self, env_params: EnvParams, env_state: NavState, action) -> NavState:
-        return jax.vmap(self.env.step, in_axes=(None, 0, 0))(env_params, env_state, action)
+    def env_step(self, env_params: EnvParams, env_state: NavState, action, render: bool = True) -> NavState:
+        """The batch's `NavEnv.step`; render=False leaves obs {} (nothing rendered)."""
+        step = functools.partial(self.env.step, render=render)
+        return jax.vmap(step, in_axes=(None, 0, 0))(env_params, env_state, action)
+
+    def observe(self, env_params: EnvParams, env_state: NavState) -> NavState:
+        """`env_state` with the observations of its episode states rendered (B panoramas)."""
+        return env_state.replace(obs=jax.vmap(self.env.observe, in_axes=(None, 0))(env_params, env_state.episode))
 
     def record(self, state: NavState, loc, action, log_prob, value, next_state: NavState) -> StepRecord:
         ep, info = state.episode, state.info
@@ -169,22 +176,28 @@ class Actor:
     def expert_segment(self, loc_variables, env_params, env_state: NavState, length: int):
         """`length` shortest-path-expert steps from `env_state`. Returns (state, records, stats).
 
-        The expert needs no network, so the scan only steps the envs; F_loc then embeds the
-        re-rendered observations of the whole segment in large batches (`over_segment`).
+        The expert needs no network, so its scan renders nothing (`expert_steps`); F_loc then
+        embeds the segment's observations, each rendered once, in large batches (`over_segment`),
+        and the returned state's observations are rendered once at the end.
         """
+        state, records, stats = self.expert_steps(env_params, env_state, length)
+        loc = self.over_segment(env_params, records, lambda obs: self.localise(loc_variables, obs))
+        return self.observe(env_params, state), records.replace(loc=loc), stats
+
+    def expert_steps(self, env_params, env_state: NavState, length: int):
+        """The expert's scan without rendering: -> (state with obs {}, records (loc zeros), stats)."""
         expert = jax.vmap(self.env.expert_action, in_axes=(None, 0))
+        no_loc = jnp.zeros(env_state.done.shape + (self.cfg.embed_dim,), jnp.float32)
 
         def body(state, _):
             action = expert(env_params, state)
-            next_state = self.env_step(env_params, state, action)
+            next_state = self.env_step(env_params, state, action, render=False)
             zeros = jnp.zeros(action.shape, jnp.float32)
-            rec = self.record(state, jnp.zeros(state.obs["rgb"].shape[:1] + (self.cfg.embed_dim,)), action,
-                              zeros, zeros, next_state)
+            rec = self.record(state, no_loc, action, zeros, zeros, next_state)
             return next_state, (rec, EpisodeStats.of(next_state))
 
-        state, (records, stats) = jax.lax.scan(body, env_state, None, length=length)
-        loc = self.over_segment(env_params, records, lambda obs: self.localise(loc_variables, obs))
-        return state, records.replace(loc=loc), sum_stats(stats)
+        state, (records, stats) = jax.lax.scan(body, env_state.replace(obs={}), None, length=length)
+        return state, records, sum_stats(stats)
 
     def over_segment(self, env_params, records: StepRecord, fn, remat: bool = False):
         """fn(obs of B envs) -> (B, ...) applied to every step of a stored segment (T, B), its
@@ -216,24 +229,16 @@ class Actor:
         in large batches (`over_segment`), and once per distinct goal of the segment
         (`goal_cache.segment_goal_embeddings`); the memory is rebuilt from the stored F_loc
         embeddings; previous actions come from the records. Returns PolicyOutput (T, B, ...).
+        Where `replay.replay_mode(cfg, train)` is "parallel" the branch before the LSTM runs over
+        all steps at once (`replay.parallel_replay`); else one `lax.scan` of the agent step.
         """
         encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
         goals = goal_cache.segment_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth, records.episode,
                                                    records.goal_index, GOAL_SLOTS_PER_ENV * records.action.shape[1])
         frames = self.over_segment(env_params, records, lambda obs: encode(obs["rgb"], obs["depth"]), remat=remat)
-
-        def body(state, xs):
-            rec, frame, goal, k = xs
-            obs = {"embedding": frame, "goal_embedding": goal}
-            out, state = policy.agent_step(variables, state, obs, rec.loc, rec.episode_start, rec.goal_changed,
-                                           self.cfg, k, train=train)
-            return state.replace(prev_action=rec.action), out
-
-        if remat:
-            body = jax.checkpoint(body)
-        keys = jax.random.split(key, records.action.shape[0])
-        _, outputs = jax.lax.scan(body, start, (records, frames, goals, keys))
-        return outputs
+        if replay_lib.replay_mode(self.cfg, train) == "parallel":
+            return replay_lib.parallel_replay(self.cfg, variables, start, records, frames, goals, key, train, remat)
+        return replay_lib.scan_replay(self.cfg, variables, start, records, frames, goals, key, train, remat)
 
 
 def with_goal_embedding(obs: dict, goal_embedding: jnp.ndarray) -> dict:

@@ -157,9 +157,22 @@ def localize(
     cfg = _checked_config(cfg, mem)
     unit = _checked_unit_embedding(mem, embedding)
     t = _checked_time(t)
+    fields, loc = localize_structure(mem, mem.features @ unit, t, cfg)
+    moved = loc.kind != KIND_STAY
+    features = mem.features.at[loc.node].set(jnp.where(moved, unit, mem.features[loc.node]))
+    return mem.replace(features=features, **fields), loc
+
+
+def localize_structure(mem, similarity: jnp.ndarray, t, cfg: MemoryConfig) -> tuple[dict, Localization]:
+    """The structural part of `localize`, given the similarity (M,) of the embedding to each slot.
+
+    mem: anything with GraphMemory's valid, adjacency, last_visit, current, forgotten fields (one
+    env).  Returns (the new values of those five fields as a dict, Localization); the slot whose
+    content becomes the embedding is `Localization.node` wherever kind != KIND_STAY.  Shared by
+    `localize` and the index tables of the replay (`acting.memory_tables`), so both decide alike.
+    """
     previous = mem.current
     has_previous = mem.valid[previous]
-    similarity = mem.features @ unit
     stay = has_previous & (similarity[previous] > cfg.threshold)
     others = mem.valid & (jnp.arange(mem.valid.shape[0]) != previous)
     best = jnp.argmax(jnp.where(others, similarity, -jnp.inf))
@@ -172,15 +185,14 @@ def localize(
     moved = kind != KIND_STAY
     adjacency = _drop_edges(mem.adjacency, node, kind == KIND_REPLACED)
     adjacency = _add_edge(adjacency, node, previous, moved & has_previous)
-    new_mem = GraphMemory(
-        features=mem.features.at[node].set(jnp.where(moved, unit, mem.features[node])),
+    fields = dict(
         valid=mem.valid.at[node].set(True),
         adjacency=adjacency,
         last_visit=mem.last_visit.at[node].set(t),
         current=node,
         forgotten=mem.forgotten.at[node].set(mem.forgotten[node] & ~moved),
     )
-    return new_mem, Localization(kind=kind, node=node, previous=previous)
+    return fields, Localization(kind=kind, node=node, previous=previous)
 
 
 def forget_lowest(mem: GraphMemory, attention: jnp.ndarray, fraction) -> GraphMemory:

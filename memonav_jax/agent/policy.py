@@ -105,6 +105,22 @@ class PolicyOutput:
 
 
 @struct.dataclass
+class MapFeatures:
+    """What the branch before the LSTM gives per step (leading B).
+
+    x (B, X): the LSTM input without the action embedding (X = H).  f_cur, f_goal (B, D): the
+    decoders' outputs (e_cur, e_goal for cnnlstm).  goal_attention (B, M), ltm_out (B, D) float32
+    as in PolicyOutput.
+    """
+
+    x: jnp.ndarray
+    f_cur: jnp.ndarray
+    f_goal: jnp.ndarray
+    goal_attention: jnp.ndarray
+    ltm_out: jnp.ndarray
+
+
+@struct.dataclass
 class RecurrentCarry:
     """The network's new recurrent tensors: lstm_h, lstm_c (B, L, H), frames (B, F, H)."""
 
@@ -213,17 +229,17 @@ class MemoNavNet(nn.Module):
         """
         e_cur, e_goal = self.encode(obs, update_stats)
         if self.cfg.has_map:
-            x, f_cur, f_goal, attention, ltm_out = self._map_branch(e_cur, e_goal, state, episode_start,
-                                                                    train, forgetting)
+            mapped = self.map_features(e_cur, e_goal, state.memory, state.step, state.ltm, episode_start, train,
+                                       forgetting)
             frames = state.frames
         else:
-            x, frames = self._frame_branch(e_cur, e_goal, state, episode_start)
-            f_cur, f_goal = e_cur, e_goal
-            attention = jnp.zeros(state.goal_attention.shape, jnp.float32)
-            ltm_out = jnp.zeros(e_cur.shape, jnp.float32)
-        x = jnp.concatenate([x, self._previous_action(state.prev_action, episode_start)], axis=-1)
-        x, lstm_h, lstm_c = self._recurrent(x, state.lstm_h, state.lstm_c, episode_start)
-        out = self._heads(x, f_cur, f_goal, attention, ltm_out)
+            projected = self.frame_input(e_cur, e_goal, state.step)
+            previous = jnp.where(episode_start[:, None, None], 0.0, state.frames)
+            frames = jnp.concatenate([previous[:, 1:], projected[:, None]], axis=1)
+            mapped = self.frame_features(e_cur, e_goal, frames)
+        x, lstm_h, lstm_c = self.recurrent_step(mapped.x, state.prev_action, state.lstm_h, state.lstm_c,
+                                                episode_start)
+        out = self.heads(x, mapped)
         return out, RecurrentCarry(lstm_h=lstm_h, lstm_c=lstm_c, frames=frames)
 
     def encode(self, obs: dict, update_stats: bool = False):
@@ -241,21 +257,29 @@ class MemoNavNet(nn.Module):
         """F_vis of panoramas (B, H, W, 3) uint8, (B, H, W, 1) -> (B, D), computed outside a step."""
         return self.visual_encoder(rgb, depth)
 
-    def _map_branch(self, e_cur, e_goal, state, episode_start, train, forgetting):
-        mem = state.memory if forgetting else jax.vmap(graph_memory.restore_all)(state.memory)
+    def map_features(self, e_cur, e_goal, memory: GraphMemory, step, ltm, episode_start, train: bool = False,
+                     forgetting: bool = False) -> "MapFeatures":
+        """The map branch of one step (memonav, vgm): everything before the LSTM but the action.
+
+        e_cur, e_goal (B, D); memory (B, M, ...) already updated with this observation; step (B,)
+        int32; ltm (B, D) the recurrent LTM input (read only when ltm="recurrent"); episode_start
+        (B,) bool.  Depends on no recurrent state otherwise, so a replay can batch it over time.
+        """
+        mem = memory if forgetting else jax.vmap(graph_memory.restore_all)(memory)
         mask = jax.vmap(graph_memory.retained)(mem)
         adjacency = jax.vmap(graph_memory.retained_adjacency)(mem)
-        time_code = sinusoidal_time_encoding(state.step[:, None] - mem.last_visit, self.cfg.embed_dim,
+        time_code = sinusoidal_time_encoding(step[:, None] - mem.last_visit, self.cfg.embed_dim,
                                              self.cfg.time_table)
         nodes = self.goal_fusion(mem.features + time_code, shared=e_goal)
-        nodes_out, ltm_out = self._working_memory(nodes, adjacency, mask, mem.last_visit, state.ltm,
+        nodes_out, ltm_out = self._working_memory(nodes, adjacency, mask, mem.last_visit, ltm,
                                                   episode_start, train)
         keys, key_mask = self._decoder_keys(nodes_out + time_code, ltm_out, mask)
         f_goal, goal_attention = self.goal_decoder(e_goal, keys, key_mask, train)
         f_cur, _ = self.cur_decoder(e_cur, keys, key_mask, train)
         goal_attention = goal_attention[:, 1:] if self.cfg.ltm_is_key else goal_attention
         x = self.fusion(jnp.concatenate([f_cur, f_goal, e_cur], axis=-1))
-        return x, f_cur, f_goal, goal_attention, ltm_out
+        return MapFeatures(x=x, f_cur=f_cur, f_goal=f_goal, goal_attention=goal_attention.astype(jnp.float32),
+                           ltm_out=ltm_out.astype(jnp.float32))
 
     def _working_memory(self, nodes, adjacency, mask, last_visit, ltm, episode_start, train):
         """Graph over retained nodes (+ LTM): -> (nodes_out (B, M, D), ltm_out (B, D))."""
@@ -290,14 +314,27 @@ class MemoNavNet(nn.Module):
         keys = jnp.concatenate([ltm_out[:, None].astype(nodes_out.dtype), nodes_out], axis=1)
         return keys, jnp.concatenate([jnp.ones_like(mask[:, :1]), mask], axis=1)
 
-    def _frame_branch(self, e_cur, e_goal, state, episode_start):
-        """CNN-LSTM input: -> (x (B, H), frames (B, F, H))."""
-        e_cur = e_cur + sinusoidal_time_encoding(state.step, self.cfg.embed_dim, self.cfg.time_table)
-        projected = self.frame_projection(jnp.concatenate([e_goal, e_cur], axis=-1)).astype(jnp.float32)
-        previous = jnp.where(episode_start[:, None, None], 0.0, state.frames)
-        frames = jnp.concatenate([previous[:, 1:], projected[:, None]], axis=1)
+    def frame_input(self, e_cur, e_goal, step) -> jnp.ndarray:
+        """CNN-LSTM: the projected observation (B, H) float32 of one step (the newest frame)."""
+        e_cur = e_cur + sinusoidal_time_encoding(step, self.cfg.embed_dim, self.cfg.time_table)
+        return self.frame_projection(jnp.concatenate([e_goal, e_cur], axis=-1)).astype(jnp.float32)
+
+    def frame_features(self, e_cur, e_goal, frames) -> "MapFeatures":
+        """CNN-LSTM: the LSTM input from the last F frames (B, F, H); f_cur = e_cur, f_goal = e_goal."""
         x = nn.relu(self.frame_condenser(frames.reshape(frames.shape[0], -1)))
-        return x, frames
+        batch = e_cur.shape[0]
+        return MapFeatures(x=x, f_cur=e_cur, f_goal=e_goal,
+                           goal_attention=jnp.zeros((batch, CNNLSTM_MEMORY_SLOTS), jnp.float32),
+                           ltm_out=jnp.zeros(e_cur.shape, jnp.float32))
+
+    def recurrent_step(self, x, prev_action, lstm_h, lstm_c, episode_start):
+        """The previous-action embedding and the stacked LSTM of one step.
+
+        x (B, X) the branch output; prev_action (B,) int32; lstm_h, lstm_c (B, L, H); episode_start
+        (B,) bool zeroes the action and the LSTM state.  -> (out (B, H), h (B, L, H), c (B, L, H)).
+        """
+        x = jnp.concatenate([x, self._previous_action(prev_action, episode_start)], axis=-1)
+        return self._recurrent(x, lstm_h, lstm_c, episode_start)
 
     def _previous_action(self, prev_action, episode_start):
         index = jnp.where(episode_start, 0, prev_action + 1)
@@ -314,15 +351,17 @@ class MemoNavNet(nn.Module):
             hs.append(h.astype(jnp.float32))
         return x.astype(jnp.float32), jnp.stack(hs, axis=1), jnp.stack(cs, axis=1)
 
-    def _heads(self, x, f_cur, f_goal, attention, ltm_out) -> PolicyOutput:
+    def heads(self, x, mapped: "MapFeatures") -> PolicyOutput:
+        """Actor, critic (on the LSTM output x (B, H)) and the aux heads (on f_cur, f_goal)."""
         as_f32 = lambda y: y.astype(jnp.float32)
+        f_cur, f_goal = mapped.f_cur, mapped.f_goal
         return PolicyOutput(
             logits=as_f32(self.actor(x)),
             value=as_f32(self.critic(x)[:, 0]),
             have_been_logit=as_f32(self.have_been_head(f_cur)[:, 0]),
             distance_logit=as_f32(self.distance_head(jnp.concatenate([f_cur, f_goal], axis=-1))[:, 0]),
-            goal_attention=as_f32(attention),
-            ltm_out=as_f32(ltm_out),
+            goal_attention=mapped.goal_attention,
+            ltm_out=mapped.ltm_out,
         )
 
 
@@ -392,7 +431,7 @@ def agent_step(params: dict, state: AgentState, obs: dict, loc_embedding, episod
         memory = update_memory(memory, loc_embedding, step, episode_start, goal_changed, cfg)
     current = state.replace(memory=memory, step=step)
     out, carry = MemoNavNet(cfg).apply(params, obs, current, episode_start, train=train,
-                                       forgetting=forgetting, rngs=_step_rngs(key, train))
+                                       forgetting=forgetting, rngs=step_rngs(key, train))
     if forgetting:
         memory = jax.vmap(graph_memory.forget_lowest, in_axes=(0, 0, None))(
             memory, out.goal_attention, cfg.forget_fraction)
@@ -426,7 +465,8 @@ def _resolve_forgetting(cfg: AgentConfig, train: bool, forgetting: bool | None) 
     return forgetting
 
 
-def _step_rngs(key, train: bool) -> dict:
+def step_rngs(key, train: bool) -> dict:
+    """The RNG streams of one agent step from its key: dropout (only when train) and ltm."""
     k_dropout, k_ltm = jax.random.split(key)
     return {"dropout": k_dropout, "ltm": k_ltm} if train else {"ltm": k_ltm}
 

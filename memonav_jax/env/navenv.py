@@ -141,6 +141,7 @@ class NavEnv:
         return geodesic.distance_at(field, xy)
 
     def observe(self, params: EnvParams, ep: EpisodeState) -> dict:
+        """The observation of the episode state `ep` (renders one panorama; pure)."""
         return self.observation_at(params, ep.episode, ep.goal_index, ep.pose, ep.step)
 
     def observation_at(self, params: EnvParams, episode, goal_index, pose, step) -> dict:
@@ -214,8 +215,13 @@ class NavEnv:
         info.update(self.episode_measures(params, ep, jnp.int32(0), false))
         return NavState(episode=ep, obs=self.observe(params, ep), reward=jnp.float32(0.0), done=false, info=info)
 
-    def step(self, params: EnvParams, state: NavState, action, auto_reset: bool = True) -> NavState:
-        """Applies `action` (int32: 0 STOP, 1 forward, 2 left, 3 right); auto-resets on done."""
+    def step(self, params: EnvParams, state: NavState, action, auto_reset: bool = True,
+             render: bool = True) -> NavState:
+        """Applies `action` (int32: 0 STOP, 1 forward, 2 left, 3 right); auto-resets on done.
+
+        render (static): False advances the state, reward and info without rendering; the
+        returned obs is then {} (render it with `observe(params, state.episode)` where it is read).
+        """
         cfg = self.config
         ep = state.episode
         key, move_key, reset_key = jax.random.split(ep.key, 3)
@@ -255,7 +261,8 @@ class NavEnv:
             next_ep = moved
         info = self.info(next_ep, goal_changed & ~done, done if auto_reset else jnp.bool_(False))
         info.update(measures)
-        return NavState(episode=next_ep, obs=self.observe(params, next_ep), reward=reward, done=done, info=info)
+        obs = self.observe(params, next_ep) if render else {}
+        return NavState(episode=next_ep, obs=obs, reward=reward, done=done, info=info)
 
     def episode_measures(self, params: EnvParams, ep: EpisodeState, goals_reached, finished_all) -> dict:
         """Measures of the episode as it stands (read them where `done`): the paper's SR/SPL/PR/PPL

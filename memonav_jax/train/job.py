@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -21,6 +22,7 @@ import optax
 
 from memonav_jax import configlib, parallel, world
 from memonav_jax.acting.actor import Actor
+from memonav_jax.acting.replay import replay_mode
 from memonav_jax.agent import policy
 from memonav_jax.checkpoint import Checkpointer, CheckpointError
 from memonav_jax.config import Config
@@ -298,6 +300,7 @@ def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState,
     """The host loop shared by BC and PPO: pool refresh, update, log, validate, checkpoint.
     `ready_pools` maps rounds to env params already built (the same as `job.params_for` gives)."""
     cfg = job.cfg
+    print(f"{stage}: {replay_mode(cfg.agent, train=True)} replay", file=sys.stderr, flush=True)
     purpose = {"bc": 2, "ppo": 3}[stage]
     pools = PoolRounds(lambda r: job.params_for(r, purpose, job.train_bank, cfg.pool.kind, cfg.pool.size),
                        last_round=(total - 1) // cfg.pool.refresh_every, ready=ready_pools)

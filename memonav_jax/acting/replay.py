@@ -1,0 +1,157 @@
+"""The parallel-in-time replay: the branch before the LSTM batched over all T × B steps at once.
+
+With forgetting off and an LTM that is not recurrent (nor random_node), nothing before the LSTM
+depends on the recurrent state: the memory follows from the stored F_loc embeddings and flags
+(`memory_tables`), and the map branch (goal fusion, GATv2 / GCN, decoders, fusion MLP) is a
+function of one step's inputs alone.  The CNN-LSTM's frame stack is a window over the segment's
+projected observations.  So that branch runs over chunks of ≈ `STEPS_PER_CHUNK` env-steps (vmapped
+over time, rematerialised), only the previous-action embedding and the LSTM stay in a `lax.scan`,
+and the heads run on the stacked LSTM outputs.  The result equals the step-by-step replay's in
+outputs and gradients (same parameters, same per-step dropout keys).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+
+from memonav_jax.acting import memory_tables
+from memonav_jax.agent import policy
+from memonav_jax.agent.agent_config import AgentConfig
+from memonav_jax.agent.policy import MapFeatures, MemoNavNet
+
+ReplayMode = Literal["parallel", "scan"]
+RECURRENT_LTM_MODES = ("recurrent", "random_node")  # the LTM input depends on state or a per-step draw
+STEPS_PER_CHUNK = 1024  # env-steps of the map branch computed in one batch
+
+
+def replay_mode(cfg: AgentConfig, train: bool) -> ReplayMode:
+    """"parallel" where the branch before the LSTM depends on no recurrent state, else "scan".
+
+    scan: cfg.replay == "scan"; forgetting active in this mode (`cfg.forgetting_active(train)`);
+    ltm "recurrent" or "random_node".  parallel otherwise (cnnlstm included).
+    """
+    if cfg.replay == "scan":
+        return "scan"
+    if cfg.has_map and (cfg.forgetting_active(train) or cfg.ltm in RECURRENT_LTM_MODES):
+        return "scan"
+    return "parallel"
+
+
+def parallel_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState, records, frames: jnp.ndarray,
+                    goals: jnp.ndarray, key, train: bool = True, remat: bool = True) -> policy.PolicyOutput:
+    """The agent's outputs (T, B, ...) along a stored segment, the map branch batched over time.
+
+    start: AgentState (B, ...) before the segment; records: StepRecord (T, B) (loc, episode_start,
+    goal_changed, action are read); frames, goals: (T, B, D) F_vis embeddings of the current and
+    goal panoramas; key: split into one key per step as the step-by-step replay does.
+    """
+    if replay_mode(cfg, train) != "parallel":
+        raise ValueError(f"the parallel replay is not exact for this config (ltm={cfg.ltm!r}, forgetting "
+                         f"active={cfg.forgetting_active(train)}, replay={cfg.replay!r}); use the scan replay.")
+    keys = jax.random.split(key, records.action.shape[0])
+    branch = map_branch if cfg.has_map else frame_branch
+    mapped = branch(cfg, variables, start, records, frames, goals, keys, train, remat)
+    prev_action = jnp.concatenate([start.prev_action[None], records.action[:-1]], axis=0)
+    x = lstm_over_time(cfg, variables, start, mapped.x, prev_action, records.episode_start)
+    return jax.vmap(lambda h, m: MemoNavNet(cfg).apply(variables, h, m, method=MemoNavNet.heads))(x, mapped)
+
+
+def scan_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState, records, frames: jnp.ndarray,
+                goals: jnp.ndarray, key, train: bool = True, remat: bool = True) -> policy.PolicyOutput:
+    """The step-by-step replay: `policy.agent_step` in a `lax.scan` over the segment (T, B).
+
+    Arguments as `parallel_replay`; valid for every config (forgetting, recurrent LTM included).
+    """
+    def body(state, xs):
+        rec, frame, goal, k = xs
+        obs = {"embedding": frame, "goal_embedding": goal}
+        out, state = policy.agent_step(variables, state, obs, rec.loc, rec.episode_start, rec.goal_changed,
+                                       cfg, k, train=train)
+        return state.replace(prev_action=rec.action), out
+
+    if remat:
+        body = jax.checkpoint(body)
+    keys = jax.random.split(key, records.action.shape[0])
+    return jax.lax.scan(body, start, (records, frames, goals, keys))[1]
+
+
+def chunk_steps(steps: int, batch: int) -> int:
+    """Time steps per chunk of the batched branch: ≈ STEPS_PER_CHUNK env-steps, at least 1."""
+    return max(1, min(steps, STEPS_PER_CHUNK // batch))
+
+
+def map_branch(cfg, variables, start, records, frames, goals, keys, train, remat) -> MapFeatures:
+    """memonav / vgm: `MemoNavNet.map_features` of every step, memories gathered from the tables."""
+    tables = memory_tables.build_tables(start.memory, start.step, records.loc, records.episode_start,
+                                        records.goal_changed, cfg.memory_config())
+    sources = jax.lax.stop_gradient(memory_tables.segment_sources(start.memory, records.loc))
+    net = MemoNavNet(cfg)
+
+    def one_step(xs):
+        table, e_cur, e_goal, episode_start, k = xs
+        memory = memory_tables.memory_at(table, sources)
+        return net.apply(variables, e_cur, e_goal, memory, table.step, start.ltm, episode_start, train, False,
+                         rngs=policy.step_rngs(k, train), method=MemoNavNet.map_features)
+
+    fn = jax.checkpoint(one_step) if remat else one_step
+    steps, batch = records.action.shape
+    return jax.lax.map(fn, (tables, frames, goals, records.episode_start, keys),
+                       batch_size=chunk_steps(steps, batch))
+
+
+def frame_branch(cfg, variables, start, records, frames, goals, keys, train, remat) -> MapFeatures:
+    """cnnlstm: the projected observations of every step, then each step's window of the last F."""
+    del keys, train  # the frame branch has no dropout
+    net = MemoNavNet(cfg)
+    steps, batch = records.action.shape
+    step = step_counters(start.step, records.episode_start)
+    project = lambda e_cur, e_goal, t: net.apply(variables, e_cur, e_goal, t, method=MemoNavNet.frame_input)
+    projected = jax.vmap(project)(frames, goals, step)
+    windows = frame_windows(start.frames, projected, records.episode_start)
+
+    def one_step(xs):
+        e_cur, e_goal, window = xs
+        return net.apply(variables, e_cur, e_goal, window, method=MemoNavNet.frame_features)
+
+    fn = jax.checkpoint(one_step) if remat else one_step
+    return jax.lax.map(fn, (frames, goals, windows), batch_size=chunk_steps(steps, batch))
+
+
+def step_counters(start_step: jnp.ndarray, episode_start: jnp.ndarray) -> jnp.ndarray:
+    """(T, B) int32 time since the episode start of each step (as `policy.agent_step` counts)."""
+    def body(step, starts):
+        step = jnp.where(starts, 0, step + 1).astype(jnp.int32)
+        return step, step
+
+    return jax.lax.scan(body, jnp.asarray(start_step, jnp.int32), episode_start)[1]
+
+
+def frame_windows(start_frames: jnp.ndarray, projected: jnp.ndarray, episode_start: jnp.ndarray) -> jnp.ndarray:
+    """(T, B, F, H) the CNN-LSTM frame stack of each step, zero before the step's episode start.
+
+    start_frames (B, F, H): the stack before the segment; projected (T, B, H) each step's newest frame.
+    """
+    steps, num_frames = projected.shape[0], start_frames.shape[1]
+    sequence = jnp.concatenate([jnp.swapaxes(start_frames, 0, 1), projected], axis=0)  # (F + T, B, H)
+    times = jnp.arange(steps)[:, None] + 1 + jnp.arange(num_frames)[None]  # sequence index, time + F
+    since = jnp.where(episode_start, jnp.arange(steps)[:, None], -num_frames - 1)
+    last_start = jax.lax.cummax(since, axis=0)  # (T, B)
+    kept = (times[:, :, None] - num_frames) >= last_start[:, None, :]  # (T, F, B)
+    windows = jnp.where(kept[..., None], sequence[times], 0.0)  # (T, F, B, H)
+    return jnp.swapaxes(windows, 1, 2)
+
+
+def lstm_over_time(cfg, variables, start, x, prev_action, episode_start) -> jnp.ndarray:
+    """The previous-action embedding and the LSTM over time: x (T, B, X) -> (T, B, H)."""
+    net = MemoNavNet(cfg)
+
+    def body(carry, xs):
+        h, c = carry
+        x_t, action, starts = xs
+        out, h, c = net.apply(variables, x_t, action, h, c, starts, method=MemoNavNet.recurrent_step)
+        return (h, c), out
+
+    return jax.lax.scan(body, (start.lstm_h, start.lstm_c), (x, prev_action, episode_start))[1]
