@@ -1,22 +1,28 @@
 """Settings of the navigation agent (MemoNav, VGM, CNN-LSTM) and the paper's ablation presets.
 
 `variant_config(name)` gives the three agents of the paper's Table 1; `ablation_config(name)` gives
-the rows of its component ablation (Table 3) and LTM ablation (Table 4).
+the rows of its component ablation (Table 3) and LTM ablation (Table 4).  In a config file or an
+override, `agent.variant: vgm` applies the same preset, and keys given next to it override it
+(`AgentConfig.config_preset`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, Literal, get_args
 
-from memonav_jax.agent.graph import GATHER_METHODS, GATV2_IMPLS
+from memonav_jax import configlib
+from memonav_jax.agent.graph import GATv2Gather as GraphGather
+from memonav_jax.agent.graph import GATv2Impl as GraphImpl
 from memonav_jax.agent.memory import MemoryConfig
 
-VARIANTS = ("memonav", "vgm", "cnnlstm")
-GRAPHS = ("gatv2", "gcn")
-LTM_MODES = ("embedding", "recurrent", "none", "random_node", "mean_stm")
-COMPUTE_DTYPES = ("float32", "bfloat16")
-REPLAY_CHOICES = ("auto", "scan")
+Variant = Literal["memonav", "vgm", "cnnlstm"]
+Graph = Literal["gatv2", "gcn"]
+LTMMode = Literal["embedding", "recurrent", "none", "random_node", "mean_stm"]
+ComputeDtype = Literal["float32", "bfloat16"]
+ReplayChoice = Literal["auto", "scan"]
+VARIANTS = get_args(Variant)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,9 +58,9 @@ class AgentConfig:
                       (`acting.replay.replay_mode`); "scan": always the step-by-step replay.
     """
 
-    variant: str = "memonav"
-    graph: str = "gatv2"
-    ltm: str = "embedding"
+    variant: Variant = "memonav"
+    graph: Graph = "gatv2"
+    ltm: LTMMode = "embedding"
     ltm_in_wm: bool = True
     forgetting: bool = True
     forget_fraction: float = 0.2
@@ -74,21 +80,15 @@ class AgentConfig:
     vis_blocks: tuple[int, ...] = (2, 2, 2, 2)
     graph_layers: int = 3
     max_degree: int = 8
-    graph_impl: str = "neighbours"
-    graph_gather: str = "onehot"
+    graph_impl: GraphImpl = "neighbours"
+    graph_gather: GraphGather = "onehot"
     time_table: int = 510
     frames: int = 4
-    compute_dtype: str = "float32"
-    replay: str = "auto"
+    compute_dtype: ComputeDtype = "float32"
+    replay: ReplayChoice = "auto"
 
     def __post_init__(self):
-        _check_choice("variant", self.variant, VARIANTS)
-        _check_choice("graph", self.graph, GRAPHS)
-        _check_choice("ltm", self.ltm, LTM_MODES)
-        _check_choice("compute_dtype", self.compute_dtype, COMPUTE_DTYPES)
-        _check_choice("graph_impl", self.graph_impl, GATV2_IMPLS)
-        _check_choice("graph_gather", self.graph_gather, GATHER_METHODS)
-        _check_choice("replay", self.replay, REPLAY_CHOICES)
+        configlib.check_choices(self, "agent")
         for name in ("capacity", "embed_dim", "hidden", "lstm_layers", "action_embed",
                      "num_actions", "vis_base_width", "loc_base_width", "heads", "ffn",
                      "graph_layers", "max_degree", "time_table", "frames"):
@@ -123,10 +123,19 @@ class AgentConfig:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **overrides)
 
+    @classmethod
+    def config_preset(cls, given: Mapping[str, Any], base: AgentConfig | None) -> dict[str, Any]:
+        """The preset of the variant named in `given` for the keys not in it (configlib hook).
 
-def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ValueError(f"AgentConfig.{name}={value!r} is not known; use one of {choices}.")
+        Empty when `given` names no known variant, or the same variant as `base` (an override
+        of an existing config's other keys keeps that config's settings).
+        """
+        variant = given.get("variant")
+        if not isinstance(variant, str) or variant not in _VARIANT_PRESETS:
+            return {}
+        if base is not None and base.variant == variant:
+            return {}
+        return {k: v for k, v in _VARIANT_PRESETS[variant].items() if k not in given}
 
 
 def _check_positive_int(name: str, value: Any) -> None:
@@ -163,10 +172,11 @@ def _check_consistency(cfg: AgentConfig) -> None:
         raise ValueError("AgentConfig.ltm_in_wm=False (LTM excluded from the WM) needs an LTM; "
                          "set ltm to 'embedding' or 'recurrent'.")
     if cfg.variant == "vgm" and cfg.ltm != "none":
-        raise ValueError("variant='vgm' has no global node: set ltm='none' or use "
-                         "variant='memonav' for a VGM graph with an LTM.")
+        raise ValueError("agent.variant='vgm' has no global node: drop agent.ltm (the preset sets "
+                         "'none') or use agent.variant='memonav' for a GCN graph with an LTM.")
     if cfg.variant == "cnnlstm" and cfg.forgetting:
-        raise ValueError("variant='cnnlstm' has no map to forget from: set forgetting=False.")
+        raise ValueError("agent.variant='cnnlstm' has no map to forget from: drop agent.forgetting "
+                         "(the preset sets false).")
 
 
 _VARIANT_PRESETS: dict[str, dict[str, Any]] = {
@@ -196,7 +206,7 @@ ABLATIONS = tuple(_ABLATION_PRESETS)
 def variant_config(name: str, **overrides: Any) -> AgentConfig:
     """The preset of agent `name` ("memonav" | "vgm" | "cnnlstm"), with fields overridden."""
     if name not in _VARIANT_PRESETS:
-        raise ValueError(f"Unknown variant {name!r}; use one of {tuple(_VARIANT_PRESETS)}.")
+        raise ValueError(f"unknown agent variant {name!r}; use one of {', '.join(VARIANTS)}.")
     return AgentConfig(**{**_VARIANT_PRESETS[name], **overrides})
 
 
@@ -208,5 +218,5 @@ def ablation_config(name: str, **overrides: Any) -> AgentConfig:
     mean_stm (Table 4 rows 2..4); recurrent_ltm (the reference code's "respawn" global node).
     """
     if name not in _ABLATION_PRESETS:
-        raise ValueError(f"Unknown ablation {name!r}; use one of {ABLATIONS}.")
+        raise ValueError(f"Unknown ablation {name!r}; use one of {', '.join(ABLATIONS)}.")
     return variant_config("memonav", **{**_ABLATION_PRESETS[name], **overrides})
