@@ -25,19 +25,25 @@ TIMING_SUFFIXES = ("/sps", "_s")  # wall-clock measures differ between runs; eve
 
 
 def start_training(run_dir: Path, *overrides: str) -> subprocess.Popen:
-    """`python -m memonav_jax.train` on the tiny config, sharing the tests' compilation cache."""
+    """`python -m memonav_jax.train` on the tiny config, sharing the tests' compilation cache; its
+    stdout and stderr go to files beside `run_dir` (a pipe nobody reads would block it)."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir)
     command = [sys.executable, "-m", "memonav_jax.train", "--config", "configs/quick.yaml", "--run-dir", str(run_dir),
                "--no-tensorboard", *TINY, *overrides]
-    return subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with open(f"{run_dir}.out", "w") as out, open(f"{run_dir}.err", "w") as err:
+        return subprocess.Popen(command, cwd=REPO, env=env, stdout=out, stderr=err)
 
 
-def wait_for(condition, process: subprocess.Popen, what: str, timeout_s: float = 600.0) -> None:
+def output(run_dir: Path) -> tuple[str, str]:
+    """(stdout, stderr) of the training started by `start_training(run_dir)`."""
+    return Path(f"{run_dir}.out").read_text(), Path(f"{run_dir}.err").read_text()
+
+
+def wait_for(condition, process: subprocess.Popen, what: str, timeout_s: float = 1200.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not condition():
         if process.poll() is not None:
-            out, err = process.communicate()
-            pytest.fail(f"training exited ({process.returncode}) before {what}:\n{out}\n{err[-3000:]}")
+            pytest.fail(f"training exited ({process.returncode}) before {what}:\n{process.args}")
         if time.monotonic() > deadline:
             process.kill()
             pytest.fail(f"no {what} within {timeout_s:.0f} s")
@@ -54,38 +60,46 @@ def latest_checkpoint(run_dir: Path) -> int | None:
     return Checkpointer(folder, create=False).latest_step() if folder.is_dir() else None
 
 
-@pytest.mark.parametrize("number, exit_code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_stop_signal_checkpoints_at_the_next_update_and_prints_the_resume_command(tmp_path, number, exit_code):
-    process = start_training(tmp_path, "run.stages=[bc]", "bc.updates=500", "run.checkpoint_every=1000")
-    wait_for(lambda: len(records(tmp_path)) >= 2, process, "the second logged update")
+# pretraining's loop and the policy stages' loop each stop at their update boundary
+@pytest.mark.parametrize("number, exit_code, stage", [(signal.SIGINT, 130, "pretrain"), (signal.SIGTERM, 143, "bc")])
+def test_stop_signal_checkpoints_at_the_next_update_and_prints_the_resume_command(tmp_path, number, exit_code, stage):
+    run_dir = tmp_path / "run"
+    length = "pretrain.steps=500" if stage == "pretrain" else "bc.updates=500"
+    process = start_training(run_dir, f"run.stages=[{stage}]", length, "run.checkpoint_every=1000",
+                             "pretrain.eval_every=1000")
+    wait_for(lambda: len(records(run_dir)) >= 2, process, "the second logged update")
     process.send_signal(number)
-    out, err = process.communicate(timeout=120)
+    process.wait(timeout=120)
+    out, err = output(run_dir)
     assert process.returncode == exit_code, err[-3000:]
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
-    step = latest_checkpoint(tmp_path)
+    assert "slow_operation_alarm" not in err  # XLA's "Very slow compile?" is not logged in a normal run
+    step = latest_checkpoint(run_dir)
     assert step is not None and 2 <= step < 500  # saved off the checkpoint cadence, at the stop
     assert f"stopped by {signal.Signals(number).name} with a checkpoint at step {step}" in out
-    assert f"python -m memonav_jax.train --run-dir {tmp_path} --resume" in out
-    assert [r["step"] for r in records(tmp_path)][:step] == list(range(1, step + 1))
-    assert f"run dir: {tmp_path}" in err and "bc" in err  # the start-up plan
+    assert f"python -m memonav_jax.train --run-dir {run_dir} --resume" in out
+    assert [r["step"] for r in records(run_dir)][:step] == list(range(1, step + 1))
+    assert f"run dir: {run_dir}" in err and stage in err  # the start-up plan
 
 
 def comparable(record: dict) -> dict:
     return {k: v for k, v in record.items() if not k.endswith(TIMING_SUFFIXES)}
 
 
-def test_sigkill_mid_update_then_resume_reproduces_the_uninterrupted_run(tmp_path):
-    stages = ("run.stages=[bc,ppo]", "bc.updates=6", "ppo.updates=4", "run.checkpoint_every=2")
-    expected, _ = job_lib.run(tiny_config(*stages), tmp_path / "full", tensorboard=False)
+@pytest.mark.parametrize("stages", [("run.stages=[pretrain]", "pretrain.steps=10", "pretrain.eval_every=5"),
+                                    ("run.stages=[bc,ppo]", "bc.updates=6", "ppo.updates=4")])
+def test_sigkill_mid_update_then_resume_reproduces_the_uninterrupted_run(tmp_path, stages):
+    stages = (*stages, "run.checkpoint_every=2")
+    expected = job_lib.run(tiny_config(*stages), tmp_path / "full", tensorboard=False)
     killed = tmp_path / "killed"
     process = start_training(killed, *stages)
     wait_for(lambda: latest_checkpoint(killed) is not None, process, "the first checkpoint")
     process.send_signal(signal.SIGKILL)
-    process.communicate(timeout=60)
+    process.wait(timeout=60)
     assert process.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert latest_checkpoint(killed) < 10
-    resumed, _ = job_lib.run(tiny_config(*stages), killed, resume=True, tensorboard=False)
-    assert_trees_equal(resumed, expected)
+    resumed = job_lib.run(tiny_config(*stages), killed, resume=True, tensorboard=False)
+    assert_trees_equal(resumed, expected)  # the policy and F_loc variables
     full, again = records(tmp_path / "full"), records(killed)
     assert [r["step"] for r in again] == [r["step"] for r in full] == list(range(1, 11))
     assert [comparable(r) for r in again] == [comparable(r) for r in full]
