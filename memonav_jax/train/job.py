@@ -29,7 +29,9 @@ from memonav_jax.config import Config
 from memonav_jax.evaluate.batch import evaluate_pool
 from memonav_jax.train import bc, ppo, pretrain
 from memonav_jax.train.logging import RunLogger, progress_bar, short_postfix
+from memonav_jax.train.plan import plan_lines, scene_generation_note
 from memonav_jax.train.state import TrainState, all_finite, new_train_state
+from memonav_jax.train.stopping import Interrupted, StopSignals
 
 
 class TrainingDiverged(RuntimeError):
@@ -72,9 +74,10 @@ class Job:
     """One run directory: config, scene banks, env, logger, checkpointer."""
 
     def __init__(self, cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: bool = True,
-                 stop_after: int | None = None):
+                 stop_after: int | None = None, quiet: bool = False):
         self.cfg = cfg
         self.updates_left = stop_after
+        self.signals: StopSignals | None = None  # set by `run`: SIGINT / SIGTERM stop requests
         self.started = time.monotonic()
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -93,6 +96,8 @@ class Job:
         except ValueError as exc:
             raise configlib.ConfigError(str(exc)) from None
         self.actor = Actor(self.env, cfg.agent, mesh=self.mesh if self.mesh.size > 1 else None)
+        if not quiet:
+            self.announce()
         self.train_bank = world.scene_bank(cfg, "train")
         self.val_bank = world.scene_bank(cfg, "val")
         self.logger = RunLogger(self.run_dir, tensorboard=tensorboard,
@@ -119,6 +124,13 @@ class Job:
                 raise CheckpointError(f"the checkpoint is at {meta['stage']} update {meta['stage_update']}, past the "
                                       f"{length} updates this config gives that stage")
         return meta
+
+    def announce(self) -> None:
+        """Prints the start-up plan (devices, run dir, stages) and any scene generation to come."""
+        devices = list(self.mesh.devices.flat)
+        lines = plan_lines(self.cfg, self.run_dir, devices, stage_lengths(self.cfg), self.resume_meta)
+        note = scene_generation_note(self.cfg)
+        print("\n".join(lines + ([note] if note else [])), file=sys.stderr, flush=True)
 
     def _stage_offsets(self) -> dict[str, int]:
         lengths, offsets, total = stage_lengths(self.cfg), {}, 0
@@ -164,6 +176,20 @@ class Job:
             self.updates_left -= 1
             if self.updates_left < 0:
                 raise Preempted()
+
+    def should_stop(self) -> bool:
+        """True once the time limit has passed or a stop signal came: checkpoint, then `stop()`."""
+        return self.out_of_time() or self.signal_received() is not None
+
+    def signal_received(self) -> int | None:
+        return None if self.signals is None else self.signals.received
+
+    def stop(self) -> None:
+        """Ends the job after its checkpoint: `Interrupted` for a signal, `Preempted` for the time limit."""
+        number = self.signal_received()
+        if number is not None:
+            raise Interrupted(number, checkpointed=True, step=self.checkpoints.latest_step())
+        raise Preempted()
 
     def out_of_time(self) -> bool:
         """True once `run.time_limit_s` (when set) has passed since the job started."""
@@ -247,12 +273,12 @@ def run_pretrain(job: Job, loc_variables):
             plain = job.log("pretrain", step, metrics)
             job.check_finite("pretrain", step, plain)
             bar.set_postfix(short_postfix(plain, ("pretrain/loss", "pretrain/val_recall_at_1")))
-        out_of_time = job.out_of_time()
-        if step % cfg.run.checkpoint_every == 0 or step == pcfg.steps or out_of_time:
+        stopping = job.should_stop()
+        if step % cfg.run.checkpoint_every == 0 or step == pcfg.steps or stopping:
             job.save("pretrain", step, state, completed=step == pcfg.steps)
         bar.update(1)
-        if out_of_time and step < pcfg.steps:
-            raise Preempted()
+        if stopping and step < pcfg.steps:
+            job.stop()
     bar.close()
     return state.variables
 
@@ -323,12 +349,12 @@ def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState,
                 plain = job.log(stage, update, meter.complete(job, update, total, state, metrics))
                 job.check_finite(stage, update, plain)
                 bar.set_postfix(short_postfix(plain, shown + (f"{stage}/sps", "eval/success")))
-            out_of_time = job.out_of_time()
-            if update % cfg.run.checkpoint_every == 0 or update == total or out_of_time:
+            stopping = job.should_stop()
+            if update % cfg.run.checkpoint_every == 0 or update == total or stopping:
                 save_policy_state(job, stage, update, total, state, carry)
             bar.update(1)
-            if out_of_time and update < total:
-                raise Preempted()
+            if stopping and update < total:
+                job.stop()
     finally:
         pools.close()
         bar.close()
@@ -377,24 +403,29 @@ def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: boo
 
     `stop_after` stops the job (returning None) after that many updates in this call, as a
     preemption would, and so does `run.time_limit_s` (after checkpointing); `resume=True` then
-    continues from the latest checkpoint.
+    continues from the latest checkpoint.  SIGINT / SIGTERM make it checkpoint at the next
+    update boundary and raise `stopping.Interrupted` (at once, before training begins).
     """
-    job = Job(cfg, run_dir, resume=resume, tensorboard=tensorboard, stop_after=stop_after)
-    try:
-        k_pol, k_loc = jax.random.split(jax.random.fold_in(job.key, 0))
-        variables, loc_variables = fresh_policy(cfg, k_pol), fresh_loc(job.actor, cfg, k_loc)
-        for stage in cfg.run.stages:
-            if job.skip(stage):
-                continue
-            if stage == "pretrain":
-                loc_variables = run_pretrain(job, loc_variables)
-            elif stage == "bc":
-                variables, loc_variables = run_bc(job, variables, loc_variables)
-            else:
-                variables, loc_variables = run_ppo(job, variables, loc_variables)
-            job.resume_meta = None
-    except Preempted:
-        return None
-    finally:
-        job.logger.close()
-    return variables, loc_variables
+    with StopSignals() as signals:
+        job = Job(cfg, run_dir, resume=resume, tensorboard=tensorboard, stop_after=stop_after)
+        job.signals, signals.armed = signals, True
+        try:
+            k_pol, k_loc = jax.random.split(jax.random.fold_in(job.key, 0))
+            variables, loc_variables = fresh_policy(cfg, k_pol), fresh_loc(job.actor, cfg, k_loc)
+            for stage in cfg.run.stages:
+                if job.skip(stage):
+                    continue
+                if job.signal_received() is not None:  # it came in the previous stage's last update
+                    raise Interrupted(job.signal_received(), checkpointed=True, step=job.checkpoints.latest_step())
+                if stage == "pretrain":
+                    loc_variables = run_pretrain(job, loc_variables)
+                elif stage == "bc":
+                    variables, loc_variables = run_bc(job, variables, loc_variables)
+                else:
+                    variables, loc_variables = run_ppo(job, variables, loc_variables)
+                job.resume_meta = None
+        except Preempted:
+            return None
+        finally:
+            job.logger.close()
+        return variables, loc_variables
