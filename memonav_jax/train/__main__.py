@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -51,9 +52,18 @@ def main(argv=None) -> int:
     from memonav_jax import parallel
     from memonav_jax.train import job
 
+    quiet_xla_log()
+    use_compilation_cache()
     parallel.initialize_distributed()
     try:
         result = job.run(cfg, run_dir, resume=args.resume, tensorboard=not args.no_tensorboard)
+    except job.Interrupted as stop:
+        if stop.step is None and (Path(run_dir) / "checkpoints").is_dir():  # it stopped at once: name the last one
+            from memonav_jax.checkpoint import Checkpointer
+
+            stop.step = Checkpointer(Path(run_dir) / "checkpoints", create=False).latest_step()
+        print(interrupted_message(stop, run_dir), flush=True)
+        return stop.exit_code
     except (CheckpointError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -66,6 +76,39 @@ def main(argv=None) -> int:
         return 0
     print(f"done: {run_dir}")
     return 0
+
+
+def quiet_xla_log() -> None:
+    """Hides XLA's C++ log, whose "Very slow compile?" alarm is logged at error level in normal CPU runs
+    (XLA offers no switch for the alarm alone), unless TF_CPP_MIN_LOG_LEVEL is set: with
+    TF_CPP_MIN_LOG_LEVEL=0 XLA logs everything.  Python-side JAX warnings are untouched."""
+    if "TF_CPP_MIN_LOG_LEVEL" in os.environ:
+        return
+    from jax._src.lib import utils  # absl's threshold; JAX's public jax_logging_level also silences its Python loggers
+
+    if hasattr(utils, "absl_set_min_log_level"):
+        utils.absl_set_min_log_level(3)  # absl FATAL: the alarm (ERROR) and below are dropped
+
+
+def use_compilation_cache() -> None:
+    """Keeps compiled updates in a persistent cache, so a second run (or a resumed one) skips compiling:
+    $JAX_COMPILATION_CACHE_DIR when set, else $MEMONAV_CACHE/jax (default ~/.cache/memonav_jax/jax)."""
+    import jax
+
+    if jax.config.jax_compilation_cache_dir is None:
+        root = os.environ.get("MEMONAV_CACHE") or os.path.join("~", ".cache", "memonav_jax")
+        jax.config.update("jax_compilation_cache_dir", os.path.join(os.path.expanduser(root), "jax"))
+
+
+def interrupted_message(stop, run_dir: str) -> str:
+    """What a stop signal did to the run, and how to continue it."""
+    resume = f"python -m memonav_jax.train --run-dir {run_dir} --resume"
+    if stop.checkpointed:
+        return f"stopped by {stop.signal_name} with a checkpoint at step {stop.step}; continue with: {resume}"
+    if stop.step is not None:
+        return (f"stopped by {stop.signal_name} at once (no new checkpoint); the run's latest checkpoint is step "
+                f"{stop.step}; continue with: {resume}")
+    return f"stopped by {stop.signal_name} before the first checkpoint; nothing to resume (start the run again)"
 
 
 if __name__ == "__main__":
