@@ -1,7 +1,7 @@
 """Where a training update spends its time: each part of one BC and one PPO update timed alone.
 
-    python tools/bench_parts.py --config configs/memonav.yaml agent.compute_dtype=bfloat16
-    python tools/bench_parts.py --config configs/quick.yaml --repeats 1          # CPU smoke run
+    python -m tools.bench_parts --config configs/memonav.yaml agent.compute_dtype=bfloat16
+    python -m tools.bench_parts --config configs/quick.yaml --repeats 1          # CPU smoke run
 
 One JSON line per part (single device), with its seconds per call, its share of its stage's
 whole update and env-steps/s for the whole update:
@@ -20,7 +20,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
+
+from tools.timing import timed
 
 STAGES = ("bc", "ppo")
 
@@ -40,21 +41,6 @@ def parse_args(argv):
     if unknown:
         p.error(f"--stages: unknown stage(s) {unknown}; choose from {','.join(STAGES)}")
     return args
-
-
-def timed(fn, args, repeats: int) -> tuple[float, float, object]:
-    """(compile seconds, seconds per call, last output) of jitted `fn(*args)`."""
-    import jax
-
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    out = jax.block_until_ready(compiled(*args))
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        out = compiled(*args)
-    jax.block_until_ready(out)
-    return compile_s, (time.perf_counter() - t0) / repeats, out
 
 
 def bc_parts(actor, cfg, params, state, key):

@@ -1,7 +1,7 @@
 """What one env-step of training costs, piece by piece: each piece timed alone on a large batch.
 
-    python tools/bench_pieces.py --config configs/memonav.yaml agent.compute_dtype=bfloat16
-    python tools/bench_pieces.py --config configs/quick.yaml --panoramas 64 --envs 16 --repeats 1   # CPU smoke
+    python -m tools.bench_pieces --config configs/memonav.yaml agent.compute_dtype=bfloat16
+    python -m tools.bench_pieces --config configs/quick.yaml --panoramas 64 --envs 16 --repeats 1   # CPU smoke
 
 One JSON line per piece with its seconds per call, microseconds per item (panorama or agent
 step) and items/s.  Pieces (each compiles in seconds, unlike a whole paper-sized update):
@@ -23,6 +23,8 @@ import json
 import sys
 import time
 
+from tools.timing import progress, timed
+
 
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -39,11 +41,6 @@ def parse_args(argv):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     return args
-
-
-def progress(message: str, start: float, tool: str = "bench_pieces") -> None:
-    """One line on stderr, so a run stopped by a time limit still shows how far it got."""
-    print(f"[{tool} {time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
 
 
 def agent_inputs(cfg, key, batch: int):
@@ -120,7 +117,6 @@ def ppo_gflop_per_env_step(gflop: dict[str, float], epochs: int, remat: bool) ->
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import jax
-    from bench_parts import timed
 
     from memonav_jax import configlib, world
     from memonav_jax.acting.actor import Actor
@@ -137,13 +133,13 @@ def main(argv=None) -> int:
     actor = Actor(env, cfg.agent)
     key = jax.random.PRNGKey(0)
     env_params = world.episode_params(env, world.scene_bank(cfg, "train"), cfg.pool.kind, cfg.pool.size, 0)
-    progress(f"scenes and a pool of {cfg.pool.size} episodes ready", begin)
+    progress(f"scenes and a pool of {cfg.pool.size} episodes ready", begin, "bench_pieces")
     variables = job_lib.fresh_policy(cfg, key)
     loc_variables = job_lib.fresh_loc(actor, cfg, key)
-    progress("variables ready; building the pieces", begin)
+    progress("variables ready; building the pieces", begin, "bench_pieces")
     for name, (fn, fn_args, items) in pieces(actor, cfg, env_params, variables, loc_variables, key,
                                              args.panoramas, args.envs).items():
-        progress(f"{name}: {items} items", begin)
+        progress(f"{name}: {items} items", begin, "bench_pieces")
         if args.cost:
             print(json.dumps({"piece": name, "device": jax.devices()[0].device_kind, "items": items,
                               **cost_per_item(fn, fn_args, items)}), flush=True)

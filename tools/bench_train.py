@@ -1,7 +1,7 @@
 """End-to-end training throughput (rollout + PPO update) in env-steps/s, one JSON line per run.
 
-    python tools/bench_train.py --config configs/memonav.yaml --devices 1 --updates 5
-    python tools/bench_train.py --config configs/quick.yaml --updates 2      # CPU smoke run
+    python -m tools.bench_train --config configs/memonav.yaml --devices 1 --updates 5
+    python -m tools.bench_train --config configs/quick.yaml --updates 2      # CPU smoke run
 
 The global env count is `ppo.num_envs × devices` unless --num-envs is given (so per-device work
 stays fixed as devices are added).  The update is compiled and run once before timing.
@@ -21,7 +21,7 @@ import json
 import sys
 import time
 
-import bench_pieces
+from tools import bench_pieces
 
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 

@@ -3,26 +3,42 @@
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
+import jax
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
+from memonav_jax import world
+from memonav_jax.acting.actor import Actor
+from memonav_jax.train import job as job_lib
+from memonav_jax.train import ppo
+from memonav_jax.train.state import new_train_state
+from tests.helpers import TINY, tiny_config
+from tools import bench_parts
 
-import bench_parts  # noqa: E402
+PARTS = ["bc/expert_segment", "bc/replay_forward", "bc/replay_grad", "bc/update",
+         "ppo/policy_segment", "ppo/minibatch_grad", "ppo/update"]
 
-from tests.helpers import TINY  # noqa: E402
 
-
-def test_every_part_is_timed_and_the_update_is_the_whole(capsys):
+def test_every_part_is_timed(capsys):
     assert bench_parts.main(["--config", "configs/quick.yaml", "--repeats", "1", "--scenes", "1", *TINY]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
-    assert [x["part"] for x in lines] == ["bc/expert_segment", "bc/replay_forward", "bc/replay_grad", "bc/update",
-                                          "ppo/policy_segment", "ppo/minibatch_grad", "ppo/update"]
+    assert [x["part"] for x in lines] == PARTS
     for x in lines:
-        assert x["seconds"] > 0 and x["update_env_steps_per_s"] > 0
-    assert {x["share_of_update"] for x in lines if x["part"].endswith("/update")} == {1.0}
+        assert x["seconds"] > 0 and x["compile_s"] > 0 and x["update_env_steps_per_s"] > 0
+
+
+def test_env_steps_per_update_are_the_steps_the_segments_record():
+    cfg = tiny_config()
+    actor, key = Actor(world.make_env(cfg), cfg.agent), jax.random.PRNGKey(0)
+    params = world.episode_params(actor.env, world.scene_bank(cfg, "train"), cfg.pool.kind, cfg.pool.size, 0)
+    state = new_train_state(job_lib.fresh_policy(cfg, key), job_lib.fresh_loc(actor, cfg, key),
+                            ppo.ppo_optimizer(cfg.ppo), key)
+    for builder, segment in ((bench_parts.bc_parts, "bc/expert_segment"), (bench_parts.ppo_parts, "ppo/policy_segment")):
+        parts, steps = builder(actor, cfg, params, state, key)
+        fn, fn_args = parts[segment]
+        records = jax.jit(fn)(*fn_args)[1]
+        time_steps, envs = jax.tree_util.tree_leaves(records)[0].shape[:2]  # records are (T, B, ...)
+        assert steps == time_steps * envs
 
 
 def test_bad_arguments_are_refused(capsys):

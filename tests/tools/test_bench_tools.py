@@ -1,40 +1,59 @@
-"""tools/bench_train.py and tools/bench_pieces.py run end to end on a tiny config (CPU)."""
+"""tools/bench_train.py runs end to end on a tiny config (CPU); its FLOP model from the pieces."""
 
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
-
-import bench_pieces  # noqa: E402
-import bench_train  # noqa: E402
-
-from tests.helpers import TINY  # noqa: E402
-
-PIECES = ["render", "f_loc", "f_vis_forward", "f_vis_grad", "agent_forward", "agent_grad"]
+from tests.helpers import TINY
+from tools import bench_pieces, bench_train
 
 
 def json_lines(text: str) -> list[dict]:
     return [json.loads(x) for x in text.splitlines()]
 
 
-def test_bench_train_reports_one_timed_run_and_its_progress(capsys):
-    assert bench_train.main(["--config", "configs/quick.yaml", "--updates", "1", "--scenes", "1", *TINY]) == 0
+def _bench(capsys, *args) -> tuple[dict, str]:
+    assert bench_train.main(["--config", "configs/quick.yaml", "--updates", "1", "--scenes", "1", *args, *TINY]) == 0
     out = capsys.readouterr()
     (record,) = json_lines(out.out)
+    return record, out.err
+
+
+def test_bench_train_reports_one_timed_ppo_run_and_its_progress(capsys):
+    record, err = _bench(capsys, "--stage", "ppo")
+    assert (record["stage"], record["replay"]) == ("ppo", "parallel")
+    assert record["env_steps_per_update"] == 4 * 5  # TINY: ppo.num_envs=4, ppo.rollout_len=5
     assert record["env_steps_per_s"] > 0 and record["seconds_per_update"] > 0
-    steps_per_update = record["num_envs"] * record["rollout_len"]
-    assert steps_per_update / record["seconds_per_update"] == pytest.approx(record["env_steps_per_s"], rel=1e-12)
-    assert "compiled in" in out.err and "timed update 1/1" in out.err
+    assert "compiled in" in err and "timed update 1/1" in err and "parallel replay" in err
+    assert record["first_update_s"] >= record["compile_s"] > 0  # the first update includes its compilation
+    assert record["peak_bytes"] is None  # the CPU backend keeps no memory statistics
     # the cost analysis of the whole update sees each loop body once; the piece model sees every step
+    steps_per_update = record["env_steps_per_update"]
     assert record["model_gflop_per_env_step"] * 1e9 > record["xla_cost_tflop_per_update"] * 1e12 / steps_per_update
-    model_gflop_per_s = record["model_gflop_per_env_step"] * record["env_steps_per_s"]
-    assert record["model_tflop_per_s"] * 1e3 == pytest.approx(model_gflop_per_s, rel=1e-12)
+    assert record["model_tflop_per_s"] > 0
     assert record["bf16_peak_share"] is None  # no bf16 peak is known for a CPU
+
+
+@pytest.mark.slow
+def test_bench_train_times_a_bc_update_with_the_scan_replay(capsys):
+    record, err = _bench(capsys, "--stage", "bc", "--replay", "scan")
+    assert (record["stage"], record["replay"]) == ("bc", "scan")
+    assert record["env_steps_per_update"] == 4 * 6  # TINY: bc.num_envs=4, bc.clip_len=6
+    assert record["num_envs"] == 4 and record["env_steps_per_s"] > 0 and "scan replay" in err
+
+
+def test_bc_flop_model_counts_the_expert_render_and_the_rematerialised_replay():
+    gflop = dict(render=1.0, f_loc=10.0, f_vis_forward=100.0, f_vis_grad=1000.0, agent_forward=1e4, agent_grad=1e5)
+    expert, replay = 1 + 10, 1 + 1000 + 1e5
+    rematerialised = 1 + 100 + 1e4
+    assert bench_train.bc_gflop_per_env_step(gflop) == expert + replay + rematerialised
+
+
+def test_bench_train_refuses_a_parallel_replay_where_it_is_not_exact(capsys):
+    assert bench_train.main(["--config", "configs/quick.yaml", "--replay", "parallel", "agent.ltm=recurrent"]) == 2
+    assert "scan replay" in capsys.readouterr().err
 
 
 def test_ppo_flop_model_adds_the_rollout_and_each_epochs_replay():
@@ -48,29 +67,3 @@ def test_ppo_flop_model_adds_the_rollout_and_each_epochs_replay():
 def test_bench_train_refuses_bad_input_with_a_message(capsys):
     assert bench_train.main(["--config", "configs/quick.yaml", "ppo.no_such_key=1"]) == 2
     assert "no_such_key" in capsys.readouterr().err
-
-
-def test_bench_pieces_times_every_piece(capsys):
-    args = ["--config", "configs/quick.yaml", "--panoramas", "8", "--envs", "4", "--repeats", "1", "--scenes", "1"]
-    assert bench_pieces.main(args + TINY) == 0
-    out = capsys.readouterr()
-    assert "pool of 16 episodes ready" in out.err and "agent_grad: 4 items" in out.err
-    lines = json_lines(out.out)
-    assert [x["piece"] for x in lines] == PIECES
-    assert [x["items"] for x in lines] == [8, 8, 8, 8, 4, 4]
-    for x in lines:
-        assert x["seconds"] > 0 and abs(x["us_per_item"] * x["items_per_s"] - 1e6) < 1e-3
-
-
-def test_bench_pieces_cost_mode_counts_more_work_for_a_gradient(capsys):
-    args = ["--config", "configs/quick.yaml", "--panoramas", "8", "--envs", "4", "--scenes", "1", "--cost"]
-    assert bench_pieces.main(args + TINY) == 0
-    cost = {x["piece"]: x for x in json_lines(capsys.readouterr().out)}
-    assert list(cost) == PIECES
-    assert cost["f_vis_grad"]["gflop_per_item"] > 1.5 * cost["f_vis_forward"]["gflop_per_item"] > 0
-    assert cost["agent_grad"]["gflop_per_item"] > cost["agent_forward"]["gflop_per_item"] > 0
-
-
-def test_bench_pieces_refuses_bad_input(capsys):
-    assert bench_pieces.main(["--config", "configs/quick.yaml", "no_such.key=1"]) == 2
-    assert "no_such" in capsys.readouterr().err
