@@ -12,6 +12,7 @@ from __future__ import annotations
 import signal
 import sys
 import threading
+from typing import Self
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -50,7 +51,7 @@ class StopSignals:
         self.armed = False
         self._previous = {}
 
-    def __enter__(self) -> StopSignals:
+    def __enter__(self) -> Self:
         if threading.current_thread() is threading.main_thread():
             for number in STOP_SIGNALS:
                 self._previous[number] = signal.signal(number, self._handle)
