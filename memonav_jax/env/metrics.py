@@ -486,3 +486,25 @@ def _cell(summary: Mapping, key: str, percent: bool, digits: int) -> str:
     if math.isclose(high - summary[key], summary[key] - low, rel_tol=1e-9, abs_tol=1e-12):
         return f"{mean:.{digits}f} ± {scale * (high - low) / 2:.{digits}f}"
     return f"{mean:.{digits}f} [{scale * low:.{digits}f}, {scale * high:.{digits}f}]"  # clipped to the range
+
+
+def stop_markdown_table(rows: Mapping[str, Mapping], digits: int = 2) -> str:
+    """A Markdown table of STOP diagnostics: one row per dataset (name → dict with the
+    `stop_summary` keys; a None value, a ratio without data, shows as "–")."""
+    if not rows:
+        raise ValueError("rows is empty; pass {dataset name: stop summary}")
+    spans = " / ".join(("< 0.5", "0.5–1", "1–2", "> 2"))
+    header = ["Dataset", "STOP precision", "STOP recall", f"P(STOP) {spans} m", f"STOP chosen {spans} m",
+              "stop distance mean (p5 / p50 / p95) m"]
+    number = lambda value: "–" if value is None else f"{float(value):.{digits}f}"
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for name, summary in rows.items():
+        missing = sorted({"stop/precision", "stop/recall", "stop/distance_mean"} - set(summary))
+        if missing:
+            raise ValueError(f"row {name!r} has no {missing}; rows must come from stop_summary()")
+        by_bucket = lambda kind: " / ".join(number(summary[f"stop/{kind}_{b}"]) for b in DISTANCE_BUCKETS)
+        spread = " / ".join(number(summary[f"stop/distance_p{q}"]) for q in STOP_PERCENTILES)
+        cells = [number(summary["stop/precision"]), number(summary["stop/recall"]), by_bucket("p_stop"),
+                 by_bucket("freq"), f"{number(summary['stop/distance_mean'])} ({spread})"]
+        lines.append("| " + " | ".join([name, *cells]) + " |")
+    return "\n".join(lines)

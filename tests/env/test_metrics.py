@@ -17,6 +17,7 @@ from memonav_jax.env.metrics import (
     per_action_accuracy,
     records_from_batch,
     stop_diagnostics,
+    stop_markdown_table,
     summarise,
     summarise_by_dataset,
 )
@@ -179,6 +180,19 @@ def test_stop_diagnostics_without_any_stop_stay_finite():
     assert float(out["stop/p_stop_gt_2m"]) == pytest.approx(0.3)
     with pytest.raises(ValueError, match=r"four \(T, B\) arrays"):
         stop_diagnostics(np.zeros((2, 1)), np.zeros((2, 2), bool), np.zeros((2, 1)), 1.0, np.ones((2, 1), bool))
+
+
+def test_stop_markdown_table():
+    row = {k: float(v) for k, v in stop_diagnostics(*(np.array(a) for a in (STOP_PROB, STOP_CHOSEN, STOP_DISTANCE)),
+                                                      1.0, np.array(STOP_VALID)).items()}
+    row["stop/recall"] = None  # a ratio without data
+    lines = stop_markdown_table({"hand": row}).splitlines()
+    assert lines[0].startswith("| Dataset | STOP precision | STOP recall | P(STOP) < 0.5 / 0.5–1 / 1–2 / > 2 m |")
+    # the hand case above: precision 0.5; P(STOP) 0.7, 1/3, 1/3, 0.2; chosen 2/3, 0, 1/3, 0.5
+    assert lines[2] == ("| hand | 0.50 | – | 0.70 / 0.33 / 0.33 / 0.20 | 0.67 / 0.00 / 0.33 / 0.50 "
+                        "| 1.27 (0.32 / 0.90 / 2.76) |")
+    with pytest.raises(ValueError, match="stop_summary"):
+        stop_markdown_table({"x": {"stop/precision": 1.0}})
 
 
 def test_per_action_accuracy_by_hand():
