@@ -3,8 +3,6 @@ jit + batch, scanned steps with episode resets, forgetting one step late, recurr
 retrace guard, gradients, neighbour-list GATv2 vs dense, parameter counts at paper sizes."""
 
 import functools
-import importlib.util
-import pathlib
 
 import chex
 import flax.linen as nn
@@ -481,11 +479,9 @@ def optax_norm(tree):
 
 
 def load_model_summary():
-    path = pathlib.Path(__file__).resolve().parents[2] / "tools" / "model_summary.py"
-    spec = importlib.util.spec_from_file_location("model_summary", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    from tools import model_summary
+
+    return model_summary
 
 
 def test_parameter_counts_at_paper_sizes():

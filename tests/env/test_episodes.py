@@ -314,11 +314,8 @@ def house_lookup():
 
 
 def test_make_episodes_tool_writes_a_valid_file(tmp_path):
-    import importlib.util
+    from tools import make_episodes as tool
 
-    spec = importlib.util.spec_from_file_location("make_episodes", os.path.join(ROOT, "tools", "make_episodes.py"))
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
     out = tmp_path / "val_2goal.json"
     assert tool.main(["--split", "val", "--kind", "2goal", "--count", "4", "--num-scenes", "2", "--out", str(out)]) == 0
     loaded = episodes.load_dataset(str(out), house_lookup())

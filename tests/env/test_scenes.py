@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import itertools
 import json
 import warnings
@@ -423,10 +422,9 @@ def test_episode_file_records_and_reloads_its_mjcf_scenes(tmp_path):
 
 @pytest.fixture(scope="module")
 def show_scene():
-    spec = importlib.util.spec_from_file_location("show_scene", ROOT / "tools" / "show_scene.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    from tools import show_scene
+
+    return show_scene
 
 
 def test_show_scene_writes_a_png(show_scene, houses, tmp_path, monkeypatch):
