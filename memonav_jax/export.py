@@ -27,6 +27,7 @@ from flax import serialization, traverse_util
 
 from memonav_jax import __version__, configlib
 from memonav_jax.agent import policy
+from memonav_jax.cli import entry_point, refusing
 from memonav_jax.exported import ARTEFACTS, BATCH, FORMAT, FORMAT_VERSION, OBS_KEYS, describe_inputs
 
 
@@ -98,6 +99,7 @@ def sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+@entry_point
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m memonav_jax.export",
                                      description="Export a trained policy's step function as StableHLO + params.")
@@ -108,11 +110,8 @@ def main(argv=None) -> int:
     from memonav_jax.acting.restore import load_policy
     from memonav_jax.checkpoint import CheckpointError
 
-    try:
+    with refusing(CheckpointError, configlib.ConfigError):
         cfg, actor, variables, loc_variables = load_policy(args.checkpoint, args.step)
-    except (CheckpointError, configlib.ConfigError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     pano = cfg.env.panorama
     out = export_policy(actor, variables, loc_variables, pano.height, pano.width, args.out, configlib.to_dict(cfg))
     print(f"exported to {out}")

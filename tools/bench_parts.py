@@ -21,6 +21,7 @@ import argparse
 import json
 import sys
 
+from memonav_jax.cli import entry_point, parse_with_overrides, refusing
 from tools.timing import timed
 
 STAGES = ("bc", "ppo")
@@ -33,7 +34,7 @@ def parse_args(argv):
     p.add_argument("--scenes", type=int, default=16, help="training scenes in the bank")
     p.add_argument("--stages", default="bc,ppo", help="comma-separated stages to time: bc, ppo or bc,ppo")
     p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. agent.compute_dtype=bfloat16")
-    args = p.parse_args(argv)
+    args = parse_with_overrides(p, argv)
     if args.repeats < 1:
         p.error(f"--repeats must be >= 1, got {args.repeats}")
     args.stages = args.stages.split(",")
@@ -87,6 +88,7 @@ def ppo_parts(actor, cfg, params, state, key):
     }, pcfg.num_envs * pcfg.rollout_len
 
 
+@entry_point
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import jax
@@ -98,11 +100,8 @@ def main(argv=None) -> int:
     from memonav_jax.train import ppo
     from memonav_jax.train.state import new_train_state
 
-    try:
+    with refusing(configlib.ConfigError):
         cfg = load_config(args.config, args.overrides + [f"scenes.train_count={args.scenes}"])
-    except configlib.ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
     env = world.make_env(cfg)
     actor = Actor(env, cfg.agent)
     key = jax.random.PRNGKey(0)

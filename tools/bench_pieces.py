@@ -23,6 +23,7 @@ import json
 import sys
 import time
 
+from memonav_jax.cli import entry_point, parse_with_overrides, refusing
 from tools.timing import progress, timed
 
 
@@ -36,7 +37,7 @@ def parse_args(argv):
     p.add_argument("--cost", action="store_true",
                    help="print XLA's cost analysis (FLOPs, bytes accessed per item) instead of timing")
     p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. agent.compute_dtype=bfloat16")
-    args = p.parse_args(argv)
+    args = parse_with_overrides(p, argv)
     for name in ("panoramas", "envs", "repeats", "scenes"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
@@ -114,6 +115,7 @@ def ppo_gflop_per_env_step(gflop: dict[str, float], epochs: int, remat: bool) ->
     return rollout + epochs * replay
 
 
+@entry_point
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     import jax
@@ -123,11 +125,8 @@ def main(argv=None) -> int:
     from memonav_jax.config import load_config
     from memonav_jax.train import job as job_lib
 
-    try:
+    with refusing(configlib.ConfigError):
         cfg = load_config(args.config, args.overrides + [f"scenes.train_count={args.scenes}"])
-    except configlib.ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
     begin = time.perf_counter()
     env = world.make_env(cfg)
     actor = Actor(env, cfg.agent)

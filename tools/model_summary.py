@@ -2,9 +2,11 @@
 
 Shapes only (`jax.eval_shape`): nothing is allocated or computed, so it is instant.
 
-    python tools/model_summary.py                      # memonav, vgm, cnnlstm at 64×252
-    python tools/model_summary.py --ablations          # also every ablation preset
-    python tools/model_summary.py --obs 32 128 --override embed_dim=256 hidden=256
+    python -m tools.model_summary                      # memonav, vgm, cnnlstm at 64×252
+    python -m tools.model_summary --ablations          # also every ablation preset
+    python -m tools.model_summary --obs 32 128 agent.embed_dim=256 agent.hidden=256
+
+Overrides are dotted `agent.*` config keys, applied to every listed agent.
 """
 
 from __future__ import annotations
@@ -12,13 +14,16 @@ from __future__ import annotations
 import argparse
 import math
 import re
+import sys
 
 import jax
 
+from memonav_jax import configlib
 from memonav_jax.agent import policy
-from memonav_jax.agent.agent_config import ABLATIONS, AgentConfig, ablation_config, variant_config
+from memonav_jax.agent.agent_config import ABLATIONS, VARIANTS, AgentConfig, ablation_config, variant_config
+from memonav_jax.cli import entry_point, error_exit, parse_with_overrides, refusing
+from memonav_jax.config import Config
 
-VARIANTS = ("memonav", "vgm", "cnnlstm")
 BATCH_STATS = "(batch_stats)"
 
 
@@ -59,32 +64,31 @@ def format_table(rows: dict[str, dict[str, int]]) -> str:
     return "\n".join(out)
 
 
-def _parse_override(text: str) -> tuple[str, object]:
-    key, _, value = text.partition("=")
-    fields = {f.name: f for f in AgentConfig.__dataclass_fields__.values()}
-    if key not in fields or not value:
-        raise SystemExit(f"--override needs FIELD=VALUE with FIELD an AgentConfig field, got {text!r}")
-    default = fields[key].default
-    if isinstance(default, bool):
-        return key, value.lower() in ("1", "true", "yes")
-    if isinstance(default, tuple):
-        return key, tuple(int(v) for v in value.split(","))
-    return key, type(default)(value)
+def with_agent_overrides(cfg: AgentConfig, overrides: list[str]) -> AgentConfig:
+    """`cfg` with dotted ``agent.*=value`` overrides applied (ConfigError on a bad key or value)."""
+    return configlib.apply_overrides(Config(agent=cfg), overrides).agent
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+@entry_point
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="tools/model_summary.py", description=__doc__.splitlines()[0])
     parser.add_argument("--obs", type=int, nargs=2, default=(64, 252), metavar=("H", "W"))
     parser.add_argument("--ablations", action="store_true", help="also list every ablation preset")
-    parser.add_argument("--override", nargs="*", default=(), help="AgentConfig FIELD=VALUE for all configs")
-    args = parser.parse_args(argv)
-    over = dict(_parse_override(o) for o in args.override)
-    configs = {name: variant_config(name, **over) for name in VARIANTS}
+    parser.add_argument("overrides", nargs="*", metavar="agent.key=value",
+                        help="dotted agent config overrides for all listed agents, e.g. agent.embed_dim=256")
+    args = parse_with_overrides(parser, argv)
+    others = [o for o in args.overrides if not o.startswith("agent.")]
+    if others:
+        error_exit(f"model_summary takes only agent.* overrides, got {', '.join(others)}")
+    presets = {name: variant_config(name) for name in VARIANTS}
     if args.ablations:
-        configs.update({name: ablation_config(name, **over) for name in ABLATIONS})
+        presets.update({name: ablation_config(name) for name in ABLATIONS})
+    with refusing(configlib.ConfigError):
+        configs = {name: with_agent_overrides(cfg, args.overrides) for name, cfg in presets.items()}
     print(f"Parameters per top-level submodule, panorama {args.obs[0]}×{args.obs[1]}")
     print(format_table(summary_rows(configs, tuple(args.obs))))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,8 +1,8 @@
 """Learning curves of a run from its metrics.jsonl, one panel per metric, against env-steps.
 
-    python tools/plot_curves.py RUN_DIR/metrics.jsonl --out docs/figures/memonav_curve.png
-    python tools/plot_curves.py metrics.jsonl --out curve.png --metrics bc/accuracy train/success
-    python tools/plot_curves.py metrics.jsonl --out stop.png --metrics stop/p_stop_ acc/
+    python -m tools.plot_curves RUN_DIR/metrics.jsonl --out docs/figures/memonav_curve.png
+    python -m tools.plot_curves metrics.jsonl --out curve.png --metrics bc/accuracy train/success
+    python -m tools.plot_curves metrics.jsonl --out stop.png --metrics stop/p_stop_ acc/
 
 A --metrics entry ending in "/" or "_" is a prefix: one panel holds every key that starts with it.
 
@@ -22,6 +22,8 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+
+from memonav_jax.cli import entry_point, refusing  # noqa: E402
 
 DEFAULT_METRICS = ("bc/action_ce", "bc/accuracy", "train/success", "train/spl", "eval/success")
 
@@ -121,6 +123,7 @@ def stage_layout(config_path: Path | None) -> dict[str, tuple[int, int]]:
     return layout
 
 
+@entry_point
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("metrics_file", type=Path)
@@ -130,12 +133,9 @@ def main(argv=None) -> int:
                    help='keys to plot, one panel each; an entry ending in "/" or "_" plots every key with that '
                         'prefix in one panel (e.g. stop/p_stop_)')
     args = p.parse_args(argv)
-    try:
+    with refusing(OSError, ValueError):
         rows = read_metrics(args.metrics_file)
         present = plot(rows, args.metrics, args.out, stage_layout(args.config))
-    except (OSError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
     skipped = sorted(set(args.metrics) - set(present))
     print(f"wrote {args.out} ({', '.join(present)})" + (f"; not in the file: {', '.join(skipped)}" if skipped else ""))
     return 0

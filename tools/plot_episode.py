@@ -1,8 +1,8 @@
 """Pictures of what a trained agent did: paths, topological maps, panoramas, LTM variation, GIFs.
 
-    python tools/plot_episode.py --checkpoint runs/quick --episodes data/episodes/val_1goal_easy.json \
+    python -m tools.plot_episode --checkpoint runs/quick --episodes data/episodes/val_1goal_easy.json \
         --ids 0 3 --steps 50 100 -1 --out pics/ [--gif] [--mp4] [--forget 0.2] [--greedy] [--seed 1]
-    python tools/plot_episode.py --checkpoint runs/quick --pool-kind 1goal_easy --count 4 --ids 0 1 --out pics/
+    python -m tools.plot_episode --checkpoint runs/quick --pool-kind 1goal_easy --count 4 --ids 0 1 --out pics/
 
 --ids are indices into the dataset file (or into a pool of --count episodes of --pool-kind
 sampled on the run's validation scenes with --seed).  For each chosen episode it writes
@@ -33,6 +33,7 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
+from memonav_jax.cli import entry_point, error_exit, parse_with_overrides, refusing  # noqa: E402
 from memonav_jax.env.episodes import KINDS  # noqa: E402
 from memonav_jax.env.scenes.occupancy import AGENT_HEIGHT  # noqa: E402
 from memonav_jax.env.scenes.scene import FIRST_OBJECT_SLOT, GRID_CELL, GRID_SIZE, Scene, scene_at  # noqa: E402
@@ -66,9 +67,9 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--forget", type=float, help="forgetting fraction p (0 disables; default: the config's)")
     p.add_argument("--greedy", action="store_true", help="argmax actions (default: sampled)")
     p.add_argument("--seed", type=int, default=1, help="seed of the episodes' actions and of --pool-kind sampling")
-    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
-                   help="dotted config override, repeatable (e.g. env.max_steps=200)")
-    args = p.parse_args(argv)
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="dotted config overrides, e.g. env.max_steps=200")
+    args = parse_with_overrides(p, argv)
     if args.forget is not None and not 0.0 <= args.forget < 1.0:
         p.error(f"--forget must be in [0, 1), got {args.forget}")
     if args.max_frames < 2:
@@ -315,7 +316,7 @@ def run(args) -> list[Path]:
     from memonav_jax.acting.restore import load_policy
     from memonav_jax.evaluate.trajectory import record_episodes
 
-    overrides = list(args.override) + forgetting_overrides(args.forget)
+    overrides = list(args.overrides) + forgetting_overrides(args.forget)
     cfg, actor, variables, loc_variables = load_policy(args.checkpoint, args.step, overrides)
     if args.episodes is not None:
         from memonav_jax import world
@@ -334,6 +335,7 @@ def run(args) -> list[Path]:
     return written
 
 
+@entry_point
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     from memonav_jax import configlib
@@ -341,13 +343,9 @@ def main(argv=None) -> int:
     from memonav_jax.env.episodes import EpisodeError
 
     if args.episodes is not None and not os.path.isfile(args.episodes):
-        print(f"error: episode file {args.episodes} does not exist", file=sys.stderr)
-        return 2
-    try:
+        error_exit(f"episode file {args.episodes} does not exist")
+    with refusing(CheckpointError, configlib.ConfigError, EpisodeError, PlotError):
         written = run(args)
-    except (CheckpointError, configlib.ConfigError, EpisodeError, PlotError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     for path in written:
         print(path)
     return 0

@@ -1,7 +1,8 @@
 """Forgetting sweep: navigation metrics against the forgotten fraction p (the paper's Fig. on p).
 
-    python tools/sweep_forgetting.py --checkpoint runs/memonav --episodes data/episodes/test_2goal.json \
-        data/episodes/test_3goal.json --fractions 0 0.2 0.4 0.6 0.8 --out sweeps/memonav [--greedy] [--seed 1]
+    python -m tools.sweep_forgetting --checkpoint runs/memonav --episodes data/episodes/test_2goal.json \
+        data/episodes/test_3goal.json --fractions 0 0.2 0.4 0.6 0.8 --out sweeps/memonav [--greedy] [--seed 1] \
+        [--limit N] [key=value ...]
 
 Every dataset is evaluated at every p with `evaluation.evaluate_pool` (p = 0 switches forgetting
 off; p > 0 sets agent.forgetting=true, agent.forget_fraction=p), with the same seed at every p.
@@ -27,6 +28,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from memonav_jax.cli import entry_point, error_exit, parse_with_overrides, refusing  # noqa: E402
 from memonav_jax.env import metrics  # noqa: E402
 
 
@@ -43,9 +45,10 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--greedy", action="store_true", help="argmax actions (default: sampled, as the paper)")
     p.add_argument("--seed", type=int, default=1, help="evaluation seed (default 1), the same at every p")
     p.add_argument("--chunk", type=int, default=1024, help="episodes run at once (lower it to save memory)")
-    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
-                   help="dotted config override, repeatable (e.g. env.motion.noise=true)")
-    args = p.parse_args(argv)
+    p.add_argument("--limit", type=int, help="evaluate only the first N episodes of each dataset")
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="dotted config overrides, e.g. env.motion.noise=true")
+    args = parse_with_overrides(p, argv)
     bad = [f for f in args.fractions if not 0.0 <= f < 1.0]
     if bad:
         p.error(f"--fractions must lie in [0, 1), got {bad}")
@@ -53,6 +56,8 @@ def parse_args(argv) -> argparse.Namespace:
         p.error(f"--fractions has repeated values: {args.fractions}")
     if args.chunk <= 0:
         p.error(f"--chunk must be positive, got {args.chunk}")
+    if args.limit is not None and args.limit <= 0:
+        p.error(f"--limit must be positive, got {args.limit}")
     return args
 
 
@@ -93,12 +98,12 @@ def sweep(args) -> dict:
     params_of: dict = {}
     for p in args.fractions:
         cfg, actor, variables, loc_variables = load_policy(args.checkpoint, args.step,
-                                                           list(args.override) + forgetting_overrides(p))
+                                                           list(args.overrides) + forgetting_overrides(p))
         for path in args.episodes:
             name = dataset_name(path)
             path_actor = world.dataset_actor(actor, path)  # the file's scenes, whatever the training config's
             if name not in params_of:
-                _, params_of[name] = world.dataset_params(path_actor.env, path)
+                _, params_of[name] = world.dataset_params(path_actor.env, path, limit=args.limit)
                 most_goals = int(np.max(jax.device_get(params_of[name].pool.num_goals)))
                 datasets[name] = {"file": path, "num_goals": most_goals, "by_fraction": []}
             results = evaluate_pool(path_actor, variables, loc_variables, params_of[name], jax.random.PRNGKey(args.seed),
@@ -169,7 +174,8 @@ def write_outputs(args, datasets: dict) -> list[Path]:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     record = {"checkpoint": str(args.checkpoint), "step": args.step, "seed": args.seed, "greedy": args.greedy,
-              "overrides": list(args.override), "fractions": list(args.fractions), "datasets": datasets}
+              "limit": args.limit,
+              "overrides": list(args.overrides), "fractions": list(args.fractions), "datasets": datasets}
     paths = [out / "sweep.json", out / "sweep.md", out / "sweep.png"]
     paths[0].write_text(json.dumps(json_ready(record), indent=1))
     paths[1].write_text(markdown(datasets, args.fractions))
@@ -179,6 +185,7 @@ def write_outputs(args, datasets: dict) -> list[Path]:
     return paths
 
 
+@entry_point
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     from memonav_jax import configlib
@@ -187,18 +194,12 @@ def main(argv=None) -> int:
 
     missing = [path for path in args.episodes if not os.path.isfile(path)]
     if missing:
-        print(f"error: episode file(s) {', '.join(missing)} do not exist", file=sys.stderr)
-        return 2
+        error_exit(f"episode file(s) {', '.join(missing)} do not exist")
     names = [dataset_name(path) for path in args.episodes]
     if len(set(names)) != len(names):
-        print(f"error: the episode files must have distinct names (their stems name the datasets), got {names}",
-              file=sys.stderr)
-        return 2
-    try:
+        error_exit(f"the episode files must have distinct names (their stems name the datasets), got {names}")
+    with refusing(CheckpointError, configlib.ConfigError, EpisodeError):
         datasets = sweep(args)
-    except (CheckpointError, configlib.ConfigError, EpisodeError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     for path in write_outputs(args, datasets):
         print(path)
     print(markdown(datasets, args.fractions))

@@ -1,6 +1,8 @@
 """`python -m memonav_jax.evaluate`: see `cli.py`."""
 
+import sys
+
 from memonav_jax.evaluate.cli import main
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -20,6 +20,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from memonav_jax.cli import entry_point, error_exit, parse_with_overrides, refusing
 from memonav_jax.env import metrics
 
 
@@ -38,7 +39,7 @@ def parse_args(argv):
     p.add_argument("--chunk", type=int, default=1024, help="episodes run at once (lower it to save memory)")
     p.add_argument("--out", required=True, help="output JSON file")
     p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. env.max_steps=300")
-    args = p.parse_args(argv)
+    args = parse_with_overrides(p, argv)
     if args.forget is not None and not 0.0 <= args.forget < 1.0:
         p.error(f"--forget must be in [0, 1), got {args.forget}")
     if args.limit is not None and args.limit <= 0:
@@ -91,6 +92,7 @@ def evaluate_dataset(actor, variables, loc_variables, path: str, seed: int, chun
     return summary, per_episode
 
 
+@entry_point
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     from memonav_jax import configlib, parallel
@@ -101,9 +103,8 @@ def main(argv=None) -> int:
 
     for path in args.episodes:
         if not os.path.isfile(path):
-            print(f"error: episode file {path} does not exist", file=sys.stderr)
-            return 2
-    try:
+            error_exit(f"episode file {path} does not exist")
+    with refusing(CheckpointError, configlib.ConfigError, EpisodeError, ValueError):
         cfg, actor, variables, loc_variables = load_policy(args.checkpoint, args.step, evaluation_overrides(args))
         mesh = parallel.make_mesh(args.devices)
         if mesh.size > 1:
@@ -114,9 +115,6 @@ def main(argv=None) -> int:
                                                     args.seed, args.chunk, args.greedy, args.limit,
                                                     mesh if mesh.size > 1 else None)
             results[dataset_name(path)] = {"file": path, "summary": summary, "episodes": per_episode}
-    except (CheckpointError, configlib.ConfigError, EpisodeError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     out = {"checkpoint": str(args.checkpoint), "seed": args.seed, "greedy": args.greedy, "noise": args.noise,
            "forget": cfg.agent.forget_fraction if cfg.agent.forgetting else 0.0, "datasets": results}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
