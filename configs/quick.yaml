@@ -6,9 +6,9 @@ env:
 scenes: {source: room, room_size: 4.0, num_boxes: 8}
 pool: {kind: 1goal_easy, size: 64, refresh_every: 25}
 agent: {embed_dim: 32, hidden: 64, capacity: 16, vis_base_width: 8, loc_base_width: 8, ffn: 64,
-        heads: 2, action_embed: 8, max_degree: 4}
+        heads: 2, action_embed: 8, max_degree: 4, vis_blocks: [1, 1, 1, 1]}
 pretrain: {steps: 60, batch: 32, eval_every: 30, eval_queries: 32}
 bc: {updates: 60, num_envs: 16, clip_len: 40, lr: 1.0e-3}
-ppo: {updates: 20, num_envs: 16, rollout_len: 32, minibatches: 2, lr: 1.0e-4}
+ppo: {updates: 20, num_envs: 16, rollout_len: 32, minibatches: 2, lr: 1.0e-4, remat: false}
 eval: {every: 20, episodes: 32, kind: 1goal_easy}
 run: {log_every: 5, checkpoint_every: 20}
