@@ -147,8 +147,19 @@ def _lookup_scene(scenes_lookup, episode: Episode, num_boxes) -> Scene:
     return scene
 
 
-def _check_points_free(episode: Episode, free: np.ndarray) -> np.ndarray:
-    """(k + 1, 2) cells of the start and goals; EpisodeError if one is blocked or off the grid."""
+def check_episode_points(episode: Episode, free: np.ndarray) -> np.ndarray:
+    """(k + 1, 2) grid cells of the start and goals of `episode` on the (G, G) bool grid `free`.
+
+    EpisodeError naming the episode if a coordinate or recorded geodesic is not finite, or the
+    start or a goal lies inside an obstacle or off the navigable area.  `load_dataset` and
+    `pool.build_pool` both check every episode with it.
+    """
+    if not (np.all(np.isfinite(episode.start)) and np.all(np.isfinite(episode.goals))):
+        raise EpisodeError(f"episode {episode.episode_id}: the start and goal coordinates must be finite numbers, "
+                           f"got start {np.asarray(episode.start).tolist()} and goals {np.asarray(episode.goals).tolist()}")
+    if not np.all(np.isfinite(episode.geodesic)) or np.any(np.asarray(episode.geodesic) < 0):
+        raise EpisodeError(f"episode {episode.episode_id}: recorded leg geodesics must be finite and >= 0, "
+                           f"got {np.asarray(episode.geodesic).tolist()}")
     cells = cell_of(episode.points())
     names = ["start"] + [f"goal {k}" for k in range(episode.num_goals)]
     for name, cell, xy in zip(names, cells, episode.points()):
@@ -159,10 +170,21 @@ def _check_points_free(episode: Episode, free: np.ndarray) -> np.ndarray:
     return cells
 
 
+def check_leg_length(episode: Episode, leg: int, distance: float) -> None:
+    """EpisodeError unless leg `leg`'s recomputed geodesic `distance` (metres) is finite and within
+    GEODESIC_TOLERANCE of the recorded one (shared by `load_dataset` and `pool.build_pool`)."""
+    where = "the start" if leg == 0 else f"goal {leg - 1}"
+    if not np.isfinite(distance):
+        raise EpisodeError(f"episode {episode.episode_id}: goal {leg} is unreachable from {where} (infinite geodesic)")
+    if abs(distance - float(episode.geodesic[leg])) > GEODESIC_TOLERANCE:
+        raise EpisodeError(f"episode {episode.episode_id}: recorded geodesic {float(episode.geodesic[leg]):.2f} m of "
+                           f"leg {leg} disagrees with the recomputed {distance:.2f} m (tolerance {GEODESIC_TOLERANCE} m)")
+
+
 def _check_geodesics(episodes: list[Episode], scene: Scene, tolerance: float) -> None:
     """Recomputes every leg of `episodes` (all in `scene`) and compares with the recorded ones."""
     free = np.asarray(scene.free, bool)
-    cells = [_check_points_free(e, free) for e in episodes]
+    cells = [check_episode_points(e, free) for e in episodes]
     graph = grid_graph(free)
     goal_cells = np.concatenate([c[1:] for c in cells])
     limit = float(max(np.max(e.geodesic) for e in episodes)) + tolerance + 1.0
@@ -171,19 +193,10 @@ def _check_geodesics(episodes: list[Episode], scene: Scene, tolerance: float) ->
     for e, c in zip(episodes, cells):
         for k in range(e.num_goals):
             d = float(fields[offset + k][c[k][0], c[k][1]])
-            _check_leg(e, k, d, free, c, graph)
+            if not np.isfinite(d):  # beyond the limit: the leg's own unlimited field says how far
+                d = float(distance_fields_reference(free, c[k + 1][None], graph=graph)[0][c[k][0], c[k][1]])
+            check_leg_length(e, k, d)
         offset += e.num_goals
-
-
-def _check_leg(e: Episode, k: int, d: float, free, cells, graph) -> None:
-    where = "the start" if k == 0 else f"goal {k - 1}"
-    if not np.isfinite(d):
-        d = float(distance_fields_reference(free, cells[k + 1][None], graph=graph)[0][cells[k][0], cells[k][1]])
-    if not np.isfinite(d):
-        raise EpisodeError(f"episode {e.episode_id}: goal {k} is unreachable from {where} (infinite geodesic)")
-    if abs(d - float(e.geodesic[k])) > GEODESIC_TOLERANCE:
-        raise EpisodeError(f"episode {e.episode_id}: recorded geodesic {float(e.geodesic[k]):.2f} m of leg {k} "
-                           f"disagrees with the recomputed {d:.2f} m (tolerance {GEODESIC_TOLERANCE} m)")
 
 
 def scene_source_of(path: str, data: dict | None = None) -> dict:
@@ -244,7 +257,7 @@ def load_dataset(path: str, scenes_lookup: Callable[[int], Scene | None] | Mappi
             _check_geodesics(group, scene, GEODESIC_TOLERANCE)
         else:
             for e in group:
-                _check_points_free(e, np.asarray(scene.free, bool))
+                check_episode_points(e, np.asarray(scene.free, bool))
     return episodes
 
 

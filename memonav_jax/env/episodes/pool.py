@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from memonav_jax.env.episodes.dataset import make_dataset
+from memonav_jax.env.episodes.dataset import check_episode_points, check_leg_length, make_dataset
 from memonav_jax.env.episodes.episode import (
     Episode,
     EpisodeConfig,
@@ -111,6 +111,9 @@ def build_pool(episodes: Sequence[Episode], scene_index_of: Mapping[int, int], b
     max_goals: K, at least the most goals of any episode.  method: "jax" (`distance_fields`,
     vmapped `chunk` goals at a time), "host" (`distance_fields_reference`), or "auto" ("host" on
     a CPU backend, where Dijkstra is faster, else "jax"); both give the same fields.
+    Every episode is validated as `load_dataset` validates a file's: EpisodeError naming the
+    episode for a non-finite coordinate, a start or goal outside the free cells of its scene, an
+    unreachable goal or a recorded leg geodesic that disagrees with the fields.
     """
     if not episodes:
         raise ValueError("build_pool needs at least one episode")
@@ -122,6 +125,7 @@ def build_pool(episodes: Sequence[Episode], scene_index_of: Mapping[int, int], b
     if free_bank.ndim != 3:
         raise ValueError(f"bank must be a Scene bank with free (S, G, G), got free shape {free_bank.shape}")
     arrays, pair_of = _pool_arrays(list(episodes), scene_index_of, free_bank.shape[0], max_goals)
+    point_cells = [check_episode_points(e, free_bank[arrays["scene_index"][n]]) for n, e in enumerate(episodes)]
     pair_scene = np.concatenate([np.full(e.num_goals, arrays["scene_index"][n]) for n, e in enumerate(episodes)])
     pair_cells = np.concatenate([cell_of(e.goals[:, :2]) for e in episodes]).astype(np.int32)
     if method == "auto":
@@ -130,7 +134,22 @@ def build_pool(episodes: Sequence[Episode], scene_index_of: Mapping[int, int], b
         fields = _host_fields_of_pairs(free_bank, pair_scene, pair_cells)
     else:
         fields = _device_fields(free_bank, pair_scene, pair_cells, chunk)
+    _check_legs(list(episodes), point_cells, fields)
     return EpisodePool(**{k: jnp.asarray(v) for k, v in arrays.items()}, fields=fields[jnp.asarray(pair_of)])
+
+
+def _check_legs(episodes: list[Episode], point_cells: list[np.ndarray], fields: jnp.ndarray) -> None:
+    """`check_leg_length` of every leg: the field of goal k (pairs in episode order) at point k."""
+    pairs = np.concatenate([np.arange(e.num_goals) for e in episodes]) + np.repeat(
+        np.cumsum([0] + [e.num_goals for e in episodes[:-1]]), [e.num_goals for e in episodes])
+    at = np.concatenate([c[:-1] for c in point_cells])
+    distances = np.asarray(jax.device_get(fields[jnp.asarray(pairs), jnp.asarray(at[:, 0]), jnp.asarray(at[:, 1])]),
+                           np.float64)
+    leg = 0
+    for e in episodes:
+        for k in range(e.num_goals):
+            check_leg_length(e, k, float(distances[leg]))
+            leg += 1
 
 
 def sample_pool(bank: Scene, kind: str, count: int, seed: int, max_goals: int | None = None,
