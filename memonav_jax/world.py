@@ -18,15 +18,24 @@ def scene_bank(cfg: Config, split: str) -> Scene:
     if sc.source == "room":
         bank = stack_scenes([box_room((sc.room_size, sc.room_size), num_boxes=sc.num_boxes, scene_id=0)])
     elif sc.source == "mjcf":
-        from memonav_jax.env.scenes.source import mjcf_scenes
-
-        bank = stack_scenes(mjcf_scenes(sc.paths, sc.num_boxes, sc.start)[0])
+        bank = stack_scenes(_mjcf_bank(sc))
     else:
         from memonav_jax.env.scenes import procedural
 
         count = sc.train_count if split == "train" else sc.val_count
         bank = procedural.load_bank(split, count, num_boxes=sc.num_boxes)
     return jax.tree_util.tree_map(jax.numpy.asarray, bank)
+
+
+def _mjcf_bank(sc) -> list[Scene]:
+    """The scenes of `scenes.paths`; a scene that cannot be used is a ConfigError naming the file."""
+    from memonav_jax import configlib
+    from memonav_jax.env.scenes.source import mjcf_scenes
+
+    try:
+        return mjcf_scenes(sc.paths, sc.num_boxes, sc.start)[0]
+    except (ValueError, FileNotFoundError) as err:  # MJCFSceneError is a ValueError
+        raise configlib.ConfigError(f"scenes.paths: {err}") from err
 
 
 def make_env(cfg: Config) -> NavEnv:
