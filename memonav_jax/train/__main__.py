@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+from memonav_jax.cli import entry_point, error_exit, parse_with_overrides, refusing
+
 EPILOG = """overrides: dotted config keys, e.g.  ppo.lr=3e-4  ppo.num_envs=64  agent.variant=vgm
 examples:
   python -m memonav_jax.train                                   # default MemoNav, default scenes
@@ -28,25 +30,25 @@ def parse_args(argv):
     parser.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --run-dir")
     parser.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard event files")
     parser.add_argument("overrides", nargs="*", help="dotted config overrides key=value")
-    return parser.parse_args(argv)
+    return parse_with_overrides(parser, argv)
 
 
+@entry_point
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     from memonav_jax.checkpoint import CheckpointError
     from memonav_jax.config import load_config
     from memonav_jax.configlib import ConfigError
 
-    if args.resume and args.config is None and args.run_dir and (Path(args.run_dir) / "config.yaml").is_file():
-        args.config = str(Path(args.run_dir) / "config.yaml")  # a resumed run keeps its own config
-    try:
-        cfg = load_config(args.config, args.overrides)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     if args.resume and not args.run_dir:
-        print("error: --resume needs --run-dir (the run to continue)", file=sys.stderr)
-        return 2
+        error_exit("--resume needs --run-dir (the run to continue)")
+    if args.resume and not Path(args.run_dir).is_dir():
+        error_exit(f"--resume: the run directory {args.run_dir} does not exist; give the --run-dir of an "
+                   "earlier run, or drop --resume to start a new one")
+    if args.resume and args.config is None and (Path(args.run_dir) / "config.yaml").is_file():
+        args.config = str(Path(args.run_dir) / "config.yaml")  # a resumed run keeps its own config
+    with refusing(ConfigError):
+        cfg = load_config(args.config, args.overrides)
     run_dir = args.run_dir or f"runs/{cfg.agent.variant}-{time.strftime('%Y%m%d-%H%M%S')}"
 
     from memonav_jax import parallel
@@ -56,7 +58,8 @@ def main(argv=None) -> int:
     use_compilation_cache()
     parallel.initialize_distributed()
     try:
-        result = job.run(cfg, run_dir, resume=args.resume, tensorboard=not args.no_tensorboard)
+        with refusing(CheckpointError, ConfigError), refusing(job.TrainingDiverged, status=3):
+            result = job.run(cfg, run_dir, resume=args.resume, tensorboard=not args.no_tensorboard)
     except job.Interrupted as stop:
         if stop.step is None and (Path(run_dir) / "checkpoints").is_dir():  # it stopped at once: name the last one
             from memonav_jax.checkpoint import Checkpointer
@@ -64,12 +67,6 @@ def main(argv=None) -> int:
             stop.step = Checkpointer(Path(run_dir) / "checkpoints", create=False).latest_step()
         print(interrupted_message(stop, run_dir), flush=True)
         return stop.exit_code
-    except (CheckpointError, ConfigError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except job.TrainingDiverged as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 3
     if result is None:
         print(f"stopped at run.time_limit_s={cfg.run.time_limit_s:g} with a checkpoint; continue with: "
               f"python -m memonav_jax.train --run-dir {run_dir} --resume run.time_limit_s=0")
