@@ -80,11 +80,15 @@ class Job:
         self.signals: StopSignals | None = None  # set by `run`: SIGINT / SIGTERM stop requests
         self.started = time.monotonic()
         self.run_dir = Path(run_dir)
+        if resume and not self.run_dir.is_dir():
+            raise CheckpointError(f"--resume: the run directory {self.run_dir} does not exist (nothing was "
+                                  "created); give the --run-dir of an earlier run, or drop --resume to start one")
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.checkpoints = Checkpointer(self.run_dir / "checkpoints", keep=cfg.run.keep_checkpoints)
         if not resume and self.checkpoints.latest_step() is not None:
-            raise CheckpointError(f"{self.run_dir} already holds checkpoints; pass --resume to continue that run "
-                                  "or choose another --run-dir (nothing was overwritten)")
+            raise CheckpointError(f"{self.run_dir} already holds checkpoints of a run; continue it with "
+                                  f"`python -m memonav_jax.train --run-dir {self.run_dir} --resume`, or choose "
+                                  "another --run-dir (nothing was overwritten)")
         self.resume_meta = self._resume_meta() if resume else None
         configlib.save_yaml(cfg, self.run_dir / "config.yaml")
         self.env = world.make_env(cfg)
