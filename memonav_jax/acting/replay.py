@@ -24,7 +24,7 @@ from memonav_jax.agent.policy import MapFeatures, MemoNavNet
 
 ReplayMode = Literal["parallel", "scan"]
 RECURRENT_LTM_MODES = ("recurrent", "random_node")  # the LTM input depends on state or a per-step draw
-STEPS_PER_CHUNK = 1024  # env-steps of the map branch computed in one batch
+STEPS_PER_CHUNK = 2048  # env-steps of the map branch computed in one batch
 
 
 def replay_mode(cfg: AgentConfig, train: bool) -> ReplayMode:
