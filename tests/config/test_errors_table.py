@@ -135,6 +135,14 @@ def config_case(*overrides):
     return lambda tmp_path, capsys: error_of(load_config, None, list(overrides))
 
 
+def config_case_then_bank(*overrides):
+    """The error of building the train scene bank of the config `overrides` name."""
+    from memonav_jax import world
+
+    return lambda tmp_path, capsys: error_of(world.scene_bank, load_config(None, list(overrides)), "train",
+                                             errors=ConfigError)
+
+
 def resume_missing(tmp_path, capsys):
     missing = tmp_path / "never_made"
     message = cli_error(train_main(), ["--run-dir", str(missing), "--resume"], capsys)
@@ -161,6 +169,36 @@ def checkpoint_missing(tmp_path, capsys):
 
 def checkpoint_empty(tmp_path, capsys):
     return cli_error(export_main(), ["--checkpoint", str(tmp_path), "--out", str(tmp_path / "e")], capsys)
+
+
+OPEN_FLOOR = ("<mujoco><worldbody><geom type='plane' size='5 5 0.1'/>"
+              "<geom type='box' pos='1 1 0.5' size='0.3 0.3 0.5'/>{}</worldbody></mujoco>")
+CLOSED_ROOM = ("<mujoco><worldbody><geom type='plane' size='5 5 0.1'/>"
+               "<geom type='box' pos='2 -0.05 1' size='2.1 0.05 1'/><geom type='box' pos='2 4.05 1' size='2.1 0.05 1'/>"
+               "<geom type='box' pos='-0.05 2 1' size='0.05 2.1 1'/><geom type='box' pos='4.05 2 1' size='0.05 2.1 1'/>"
+               "<geom type='box' pos='2 2 0.4' size='0.3 0.3 0.4'/></worldbody></mujoco>")
+
+
+def mjcf_error(tmp_path, xml: str, *overrides: str) -> str:
+    """The error of building the scene bank of one MJCF file `xml` with `overrides`."""
+    from memonav_jax import world
+
+    path = tmp_path / "scene.xml"
+    path.write_text(xml)
+    cfg = load_config(None, ["scenes.source=mjcf", f"scenes.paths=[{path}]", *overrides])
+    return error_of(world.scene_bank, cfg, "train", errors=ConfigError)
+
+
+def mjcf_file_changed(tmp_path, capsys):
+    from memonav_jax.env.scenes.source import mjcf_scenes
+
+    path = tmp_path / "room.xml"
+    path.write_text(CLOSED_ROOM)
+    bank, record = mjcf_scenes([str(path)], num_boxes=16)
+    data = episodes.make_dataset(bank, "1goal_easy", 2, seed=0, num_boxes=16, scene_source=record)
+    episodes.save_dataset(data, str(tmp_path / "eps.json"))
+    path.write_text(CLOSED_ROOM.replace("0.3 0.3 0.4", "0.3 0.3 0.5"))
+    return error_of(episodes.load_dataset, str(tmp_path / "eps.json"), errors=EpisodeError)
 
 
 EVALUATE = ["--checkpoint", "runs/x", "--episodes", "data/episodes/val_2goal.json", "--out", "o.json"]
@@ -219,6 +257,16 @@ CASES = {
     "run-dir-resume-missing": resume_missing,
     "run-dir-resume-no-checkpoint": resume_without_checkpoint,
     "run-dir-holds-a-run": fresh_run_into_a_run,
+    "mjcf-needs-paths": config_case("scenes.source=mjcf"),
+    "mjcf-path-missing": config_case_then_bank("scenes.source=mjcf", "scenes.paths=[nowhere/]"),
+    "mjcf-too-wide": lambda tmp_path, capsys: mjcf_error(
+        tmp_path, OPEN_FLOOR.format("<geom type='box' pos='17 1 0.5' size='0.3 0.3 0.5'/>")),
+    "mjcf-tilted-plane": lambda tmp_path, capsys: mjcf_error(
+        tmp_path, OPEN_FLOOR.format("<geom type='plane' size='1 1 0.1' euler='30 0 0'/>")),
+    "mjcf-no-enclosed-region": lambda tmp_path, capsys: mjcf_error(tmp_path, OPEN_FLOOR.format("")),
+    "mjcf-start-blocked": lambda tmp_path, capsys: mjcf_error(tmp_path, OPEN_FLOOR.format(""), "scenes.start=[1, 1]"),
+    "mjcf-too-many-geoms": lambda tmp_path, capsys: mjcf_error(tmp_path, CLOSED_ROOM, "scenes.num_boxes=6"),
+    "mjcf-file-changed": mjcf_file_changed,
 }
 
 
