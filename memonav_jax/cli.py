@@ -65,7 +65,8 @@ def parse_with_overrides(parser: argparse.ArgumentParser, argv: list[str] | None
 
     The overrides are taken out before parsing, so they may follow a flag that takes several
     values (``--episodes a.json b.json env.max_steps=300``).  The parser should declare a
-    positional ``overrides`` (``nargs="*"``) for its help text.
+    positional ``overrides`` (``nargs="*"``) for its help text.  A flag's value that looks like
+    ``key=value`` is written ``--flag=value``.
     """
     words = list(sys.argv[1:] if argv is None else argv)
     overrides = [w for w in words if OVERRIDE_PATTERN.match(w)]
