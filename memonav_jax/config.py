@@ -137,9 +137,8 @@ class DAggerConfig:
     remat: bool = True
 
     def __post_init__(self):
+        configlib.check_choices(self, "dagger")
         _positive("dagger", self, "updates", "num_envs", "rollout_len", "lr", "max_grad_norm", "stop_weight")
-        if self.wrong_stop not in ("expert", "end"):
-            raise ValueError(f"dagger.wrong_stop must be 'expert' or 'end', got {self.wrong_stop!r}")
         for name in ("beta_start", "beta_end"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"dagger.{name} must be a probability in [0, 1], got {getattr(self, name)}")
