@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 
@@ -38,8 +40,12 @@ def _mjcf_bank(sc) -> list[Scene]:
         raise configlib.ConfigError(f"scenes.paths: {err}") from err
 
 
-def make_env(cfg: Config) -> NavEnv:
-    return NavEnv(cfg.env, cfg.scenes.num_boxes)
+def make_env(cfg: Config, noise: bool | None = None) -> NavEnv:
+    """The env of `cfg`; `noise` True/False overrides `env.motion.noise` (actuation noise)."""
+    env_cfg = cfg.env
+    if noise is not None:
+        env_cfg = dataclasses.replace(env_cfg, motion=dataclasses.replace(env_cfg.motion, noise=noise))
+    return NavEnv(env_cfg, cfg.scenes.num_boxes)
 
 
 def episode_params(env: NavEnv, bank: Scene, kind: str, count: int, seed: int) -> EnvParams:

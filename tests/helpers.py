@@ -16,6 +16,7 @@ TINY = [
     "agent.max_degree=3", "agent.vis_blocks=[1,1,1,1]",
     "pretrain.steps=2", "pretrain.batch=8", "pretrain.eval_every=2", "pretrain.eval_queries=8",
     "bc.updates=2", "bc.num_envs=4", "bc.clip_len=6",
+    "dagger.updates=2", "dagger.num_envs=4", "dagger.rollout_len=5", "dagger.beta_updates=2",
     "ppo.updates=2", "ppo.num_envs=4", "ppo.rollout_len=5", "ppo.minibatches=2",
     "eval.every=1000", "eval.episodes=4", "eval.kind=1goal_easy",
     "run.log_every=1", "run.checkpoint_every=1",

@@ -1,12 +1,13 @@
 """Behaviour cloning from the shortest-path expert run inside the vmapped env (REFERENCE §10.2).
 
-Each update starts every env on a fresh pool episode with an empty memory, lets the expert act for
-`clip_len` steps (teacher forcing: the previous action fed to the policy is the expert's), then
-replays the clip through the policy with gradients.  Envs that finish an episode inside the clip
-auto-reset, and the replay resets their memory and LSTM at the new episode's first step.
-Departure from the reference: clips start at episode starts (the reference picks a random offset
-inside a stored demo but also resets the graph at the clip start, so the memory seen is the same
-kind); demos are generated on the fly instead of read from disk.
+The expert walks one continuous stream of pool episodes per env (`imitation.warm_start` gives the
+streams random phases); each update replays the stream's next `clip_len` steps through the policy
+with gradients (teacher forcing: the previous action fed to the policy is the expert's).  A clip
+starts wherever its episode stands, with the memory, the LSTM and the time index reset at its first
+step as the reference does at a random demo offset; envs that finish an episode inside the clip
+auto-reset and the replay resets them again at the new episode's first step.  Demos are generated
+on the fly instead of read from disk.  STOP labels can be up-weighted (`stop_weight`), and every
+update sees the goal panoramas at a fresh random yaw (`goal_yaw_augment`).
 """
 
 from __future__ import annotations
@@ -15,10 +16,13 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from memonav_jax.acting import imitation
 from memonav_jax.acting.actor import Actor
 from memonav_jax.agent import policy
 from memonav_jax.config import BCConfig
-from memonav_jax.env.navenv import EnvParams
+from memonav_jax.env import metrics as env_metrics
+from memonav_jax.env.geodesic import STOP
+from memonav_jax.env.navenv import EnvParams, NavState
 from memonav_jax.train import losses
 from memonav_jax.train.state import TrainState, apply_gradients
 
@@ -27,28 +31,74 @@ def bc_optimizer(cfg: BCConfig) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
 
 
-def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig, env_params: EnvParams, start, records, key):
-    variables = {"params": params, "batch_stats": state.batch_stats}
-    out = actor.replay(variables, env_params, start, records, key, train=True)
-    weight = jnp.ones_like(records.reward)
-    parts = {"action_ce": losses.behaviour_cloning_loss(out.logits, records.action, weight)}
+def imitation_parts(out, labels, records, stop_weight: float) -> dict:
+    """Class-weighted CE of outputs (T, B, ...) against expert labels (T, B), the auxiliary losses,
+    accuracy, per-action accuracy (acc/...) and the STOP share of the labels."""
+    weight = imitation.class_weights(labels, stop_weight)
+    ones = jnp.ones_like(records.reward)
+    parts = {"action_ce": losses.behaviour_cloning_loss(out.logits, labels, weight),
+             "action_ce_unweighted": losses.behaviour_cloning_loss(out.logits, labels, ones)}
     parts["have_been"], parts["distance"] = losses.auxiliary_losses(
-        out.have_been_logit, out.distance_logit, records.have_been, records.target_score, weight)
-    parts["accuracy"] = (jnp.argmax(out.logits, -1) == records.action).mean()
+        out.have_been_logit, out.distance_logit, records.have_been, records.target_score, ones)
+    parts["accuracy"] = (jnp.argmax(out.logits, -1) == labels).mean()
+    parts["stop_share"] = (labels == STOP).mean()
+    parts.update(env_metrics.per_action_accuracy(out.logits, labels, ones > 0))
+    return parts
+
+
+def stop_parts(actor: Actor, env_params: EnvParams, records, logits, stopped) -> dict:
+    """`metrics.stop_diagnostics` (stop/...) of the policy's P(STOP) along a segment (T, B):
+    logits (T, B, A); stopped (T, B) bool, where STOP was the action that counts as chosen."""
+    distance = imitation.segment_distance(actor, env_params, records)
+    stop_prob = jax.lax.stop_gradient(jax.nn.softmax(logits)[..., STOP])
+    return env_metrics.stop_diagnostics(stop_prob, stopped, distance, actor.env.config.success_distance,
+                                        jnp.ones_like(stopped, bool))
+
+
+def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig, env_params: EnvParams, start, records, key,
+            train: bool = True):
+    """The BC objective of a clip (T, B): weighted CE + aux_coef · (have-been + distance)."""
+    variables = {"params": params, "batch_stats": state.batch_stats}
+    out = actor.replay(variables, env_params, start, records, key, train=train)
+    parts = imitation_parts(out, records.action, records, cfg.stop_weight)
+    parts.update(stop_parts(actor, env_params, records, out.logits, jnp.argmax(out.logits, -1) == STOP))
     total = parts["action_ce"] + cfg.aux_coef * (parts["have_been"] + parts["distance"])
     return total, parts
 
 
-def bc_update(actor: Actor, cfg: BCConfig, env_params: EnvParams, state: TrainState):
-    """One BC update on `cfg.num_envs` fresh expert clips. Returns (state, metrics)."""
-    key, k_reset, k_loss = jax.random.split(state.key, 3)
-    env_state = actor.reset(env_params, k_reset, cfg.num_envs)
+def initial_streams(actor: Actor, cfg: BCConfig, env_params: EnvParams, key) -> NavState:
+    """The expert streams of `cfg.num_envs` envs at random phases (up to one clip)."""
+    return imitation.warm_start(actor, env_params, key, cfg.num_envs, cfg.clip_len if cfg.random_phase else 0)
+
+
+def bc_update(actor: Actor, cfg: BCConfig, env_params: EnvParams, state: TrainState, streams: NavState):
+    """One BC update on the next clip of every expert stream. Returns (state, streams, metrics)."""
+    key, k_aug, k_loss = jax.random.split(state.key, 3)
     start = actor.shard(policy.initial_agent_state(actor.cfg, cfg.num_envs))
-    state = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, env_state.obs))
-    _, records, stats = actor.expert_segment(state.loc_variables, env_params, env_state, cfg.clip_len)
-    grads, parts = jax.grad(bc_loss, has_aux=True)(state.params, state, actor, cfg, env_params, start, records, k_loss)
+    state = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, streams.obs))
+    streams, records, stats = imitation.expert_clip(actor, state.loc_variables, env_params, streams, cfg.clip_len)
+    seen = imitation.augment_goal_yaw(env_params, k_aug) if cfg.goal_yaw_augment else env_params
+    grads, parts = jax.grad(bc_loss, has_aux=True)(state.params, state, actor, cfg, seen, start, records, k_loss)
     parts["grad_norm"] = optax.global_norm(grads)
     state = apply_gradients(state, grads, bc_optimizer(cfg))
     metrics = {f"bc/{k}": v for k, v in parts.items()}
     metrics["bc/expert_success"] = stats.success / jnp.maximum(stats.count, 1.0)
-    return state.replace(update=state.update + 1, key=key), metrics
+    return state.replace(update=state.update + 1, key=key), streams, metrics
+
+
+def clip_ce(actor: Actor, cfg: BCConfig, env_params: EnvParams, state: TrainState, key) -> jnp.ndarray:
+    """Unweighted CE (no dropout, no gradient) on one fresh random-phase clip of `env_params`' pool."""
+    k_start, k_loss = jax.random.split(key)
+    streams = imitation.warm_start(actor, env_params, k_start, cfg.num_envs, cfg.clip_len)
+    _, records, _ = imitation.expert_clip(actor, state.loc_variables, env_params, streams, cfg.clip_len)
+    start = actor.shard(policy.initial_agent_state(actor.cfg, cfg.num_envs))
+    _, parts = bc_loss(state.params, state, actor, cfg, env_params, start, records, k_loss, train=False)
+    return parts["action_ce_unweighted"]
+
+
+def pool_ce(actor: Actor, cfg: BCConfig, train_params: EnvParams, fresh_params: EnvParams, state: TrainState,
+            key) -> dict:
+    """CE on the training pool and on a pool never trained on (memorisation shows as a gap)."""
+    k_train, k_fresh = jax.random.split(key)
+    return {"bc/ce_train_pool": clip_ce(actor, cfg, train_params, state, k_train),
+            "bc/ce_fresh_pool": clip_ce(actor, cfg, fresh_params, state, k_fresh)}

@@ -1,4 +1,4 @@
-"""The training job: runs the stages a config names (pretrain → bc → ppo) with checkpoints.
+"""The training job: runs the stages a config names (pretrain → bc → dagger → ppo) with checkpoints.
 
 Each stage is a host loop over one jitted update function; the loop only logs, evaluates,
 refreshes episode pools and checkpoints.  Checkpoint steps are global: a stage's updates are
@@ -27,7 +27,8 @@ from memonav_jax.agent import policy
 from memonav_jax.checkpoint import Checkpointer, CheckpointError
 from memonav_jax.config import Config
 from memonav_jax.evaluate.batch import evaluate_pool
-from memonav_jax.train import bc, ppo, pretrain
+from memonav_jax.acting import imitation
+from memonav_jax.train import bc, dagger, ppo, pretrain
 from memonav_jax.train.logging import RunLogger, progress_bar, short_postfix
 from memonav_jax.train.plan import plan_lines, scene_generation_note
 from memonav_jax.train.state import TrainState, all_finite, new_train_state
@@ -42,12 +43,13 @@ class Preempted(Exception):
     """Raised internally when `stop_after` updates have run (simulated preemption)."""
 
 
-LENGTH_KEYS = {"pretrain": "pretrain.steps", "bc": "bc.updates", "ppo": "ppo.updates"}
+LENGTH_KEYS = {"pretrain": "pretrain.steps", "bc": "bc.updates", "dagger": "dagger.updates", "ppo": "ppo.updates"}
+POOL_PURPOSE = {"bc": 2, "ppo": 3, "dagger": 5}  # seeds the stages' pool rounds apart
 BOOKKEEPING_KEYS = frozenset({"run.log_every", "run.checkpoint_every", "run.time_limit_s", "eval.every"})
 
 
 def stage_lengths(cfg: Config) -> dict[str, int]:
-    return {"pretrain": cfg.pretrain.steps, "bc": cfg.bc.updates, "ppo": cfg.ppo.updates}
+    return {"pretrain": cfg.pretrain.steps, "bc": cfg.bc.updates, "dagger": cfg.dagger.updates, "ppo": cfg.ppo.updates}
 
 
 def changed_keys(old: dict, new: dict, prefix: str = "") -> set[str]:
@@ -94,12 +96,13 @@ class Job:
         self.env = world.make_env(cfg)
         try:
             self.mesh = parallel.make_mesh(cfg.run.devices)
-            for stage, num_envs in (("bc", cfg.bc.num_envs), ("ppo", cfg.ppo.num_envs)):
+            for stage, num_envs in (("bc", cfg.bc.num_envs), ("dagger", cfg.dagger.num_envs), ("ppo", cfg.ppo.num_envs)):
                 if stage in cfg.run.stages:
                     parallel.check_divisible(num_envs, self.mesh, f"{stage}.num_envs")
         except ValueError as exc:
             raise configlib.ConfigError(str(exc)) from None
         self.actor = Actor(self.env, cfg.agent, mesh=self.mesh if self.mesh.size > 1 else None)
+        self._noisy_actor = None
         if not quiet:
             self.announce()
         self.train_bank = world.scene_bank(cfg, "train")
@@ -109,6 +112,14 @@ class Job:
         self.offsets = self._stage_offsets()
         self.key = jax.random.PRNGKey(cfg.run.seed)
         self._val_params = None
+
+    def actor_for(self, noise: bool) -> Actor:
+        """The actor whose env has actuation noise on (`noise`) or as `env.motion.noise` says."""
+        if not noise or self.cfg.env.motion.noise:
+            return self.actor
+        if self._noisy_actor is None:
+            self._noisy_actor = Actor(world.make_env(self.cfg, noise=True), self.cfg.agent, mesh=self.actor.mesh)
+        return self._noisy_actor
 
     def _resume_meta(self) -> dict | None:
         if self.checkpoints.latest_step() is None:
@@ -207,6 +218,17 @@ class Job:
         seed = world.pool_seed(self.cfg.run.seed, pool_round, purpose)
         return world.episode_params(self.env, bank, kind, count, seed)
 
+    def stage_pool(self, stage: str, round_index: int):
+        """The training pool of `stage` in round `round_index`: `pool.imitation_kind` episodes for
+        the imitation stages, `pool.kind` for PPO; DAgger's goal panoramas at a random yaw per round."""
+        kind = self.cfg.pool.kind if stage == "ppo" else self.cfg.pool.imitation_kind
+        purpose = POOL_PURPOSE[stage]
+        params = self.params_for(round_index, purpose, self.train_bank, kind, self.cfg.pool.size)
+        if stage == "dagger" and self.cfg.dagger.goal_yaw_augment:
+            key = jax.random.PRNGKey(world.pool_seed(self.cfg.run.seed, round_index, purpose + 100))
+            params = jax.jit(imitation.augment_goal_yaw)(params, key)
+        return params
+
     def val_params(self):
         """The fixed val pool of `eval.episodes` episodes (built once per job)."""
         if self._val_params is None:
@@ -295,44 +317,83 @@ def validate(job: Job, variables, loc_variables, step: int) -> dict:
 
 
 def run_bc(job: Job, variables, loc_variables):
-    """Stage 2: behaviour cloning. Returns the policy variables."""
+    """Stage 2: behaviour cloning on expert streams clipped at random phases. Returns the policy variables."""
     cfg, bcfg = job.cfg, job.cfg.bc
     state = new_train_state(variables, loc_variables, bc.bc_optimizer(bcfg), jax.random.fold_in(job.key, 2))
+    params0 = job.stage_pool("bc", 0)
+    new_streams = jax.jit(lambda p, r: bc.initial_streams(job.actor, bcfg, p, jax.random.fold_in(jax.random.fold_in(job.key, 20), r)),
+                          static_argnums=1)
+    streams = new_streams(params0, 0)
     start = 0
     if job.resume_for("bc"):
-        state, start = job.restore("bc", state)
-    update = jax.jit(lambda p, s: bc.bc_update(job.actor, bcfg, p, s))
-    return policy_loop(job, "bc", bcfg.updates, start, state, lambda p, s, c: (*update(p, s), c), None,
-                       ("bc/action_ce", "bc/accuracy"))
+        (state, streams), start = job.restore("bc", (state, streams))
+    update = jax.jit(lambda p, s, c: bc.bc_update(job.actor, bcfg, p, s, c))
+    fresh = job.params_for(0, 8, job.train_bank, cfg.pool.imitation_kind, cfg.pool.size)
+    probe = jax.jit(lambda p, s, k: bc.pool_ce(job.actor, bcfg, p, fresh, s, k))
+
+    def step_fn(p, s, c):
+        s, c, m = update(p, s, c)
+        return s, m, c
+
+    return policy_loop(job, "bc", bcfg.updates, start, state, step_fn, streams, ("bc/action_ce", "bc/accuracy"),
+                       ready_pools={0: params0}, new_carry=new_streams,
+                       probe=lambda p, s, u: probe(p, s, jax.random.PRNGKey(u)))
+
+
+def run_dagger(job: Job, variables, loc_variables):
+    """Stage 3: DAgger (the learner acts with noise, the expert labels). Returns the policy variables."""
+    dcfg = job.cfg.dagger
+    actor = job.actor_for(dcfg.noise)
+    state = new_train_state(variables, loc_variables, dagger.dagger_optimizer(dcfg), jax.random.fold_in(job.key, 5))
+    params0 = job.stage_pool("dagger", 0)
+    new_carry = jax.jit(lambda p, r: actor.initial_carry(p, jax.random.fold_in(jax.random.fold_in(job.key, 50), r), dcfg.num_envs),
+                        static_argnums=1)
+    carry = new_carry(params0, 0)
+    start = 0
+    if job.resume_for("dagger"):
+        (state, carry), start = job.restore("dagger", (state, carry))
+    update = jax.jit(lambda p, s, c: dagger.dagger_update(actor, dcfg, p, s, c))
+
+    def step_fn(p, s, c):
+        s, c, m = update(p, s, c)
+        return s, m, c
+
+    return policy_loop(job, "dagger", dcfg.updates, start, state, step_fn, carry,
+                       ("dagger/action_ce", "dagger/success", "dagger/beta"), ready_pools={0: params0},
+                       new_carry=new_carry)
 
 
 def run_ppo(job: Job, variables, loc_variables):
-    """Stage 3: PPO. Returns the policy variables."""
-    cfg, pcfg = job.cfg, job.cfg.ppo
+    """Stage 4: PPO. Returns the policy variables."""
+    pcfg = job.cfg.ppo
+    actor = job.actor_for(pcfg.noise)
     state = new_train_state(variables, loc_variables, ppo.ppo_optimizer(pcfg), jax.random.fold_in(job.key, 3))
-    params0 = job.params_for(0, 3, job.train_bank, cfg.pool.kind, cfg.pool.size)
-    carry = jax.jit(job.actor.initial_carry, static_argnums=2)(params0, jax.random.fold_in(job.key, 4), pcfg.num_envs)
+    params0 = job.stage_pool("ppo", 0)
+    new_carry = jax.jit(lambda p, r: actor.initial_carry(p, jax.random.fold_in(job.key, 4) if r == 0 else jax.random.fold_in(jax.random.fold_in(job.key, 40), r), pcfg.num_envs),
+                        static_argnums=1)
+    carry = new_carry(params0, 0)
     start = 0
     if job.resume_for("ppo"):
         (state, carry), start = job.restore("ppo", (state, carry))
-    update = jax.jit(lambda p, s, c: ppo.ppo_update(job.actor, pcfg, p, s, c))
+    update = jax.jit(lambda p, s, c: ppo.ppo_update(actor, pcfg, p, s, c))
 
     def step_fn(p, s, c):
         s, c, m = update(p, s, c)
         return s, m, c
 
     return policy_loop(job, "ppo", pcfg.updates, start, state, step_fn, carry,
-                       ("train/success", "train/spl", "train/policy"), ready_pools={0: params0})
+                       ("train/success", "train/spl", "train/policy"), ready_pools={0: params0}, new_carry=new_carry)
 
 
 def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState, step_fn, carry, shown,
-                ready_pools: dict | None = None):
-    """The host loop shared by BC and PPO: pool refresh, update, log, validate, checkpoint.
-    `ready_pools` maps rounds to env params already built (the same as `job.params_for` gives)."""
+                ready_pools: dict | None = None, new_carry=None, probe=None):
+    """The host loop shared by BC, DAgger and PPO: pool refresh, update, log, validate, checkpoint.
+    `ready_pools` maps rounds to env params already built (the same as `job.stage_pool` gives).
+    new_carry(params, round): the envs' carry restarted on a new round's pool (their episodes
+    index the pool).  probe(params, state, update): extra metrics on validation updates."""
     cfg = job.cfg
     print(f"{stage}: {replay_mode(cfg.agent, train=True)} replay", file=sys.stderr, flush=True)
-    purpose = {"bc": 2, "ppo": 3}[stage]
-    pools = PoolRounds(lambda r: job.params_for(r, purpose, job.train_bank, cfg.pool.kind, cfg.pool.size),
+    pools = PoolRounds(lambda r: job.stage_pool(stage, r),
                        last_round=(total - 1) // cfg.pool.refresh_every, ready=ready_pools)
     bar = progress_bar(stage, total, start)
     params, pool_round, meter = None, None, Meter(stage, cfg)
@@ -344,12 +405,16 @@ def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState,
                 t0 = time.perf_counter()
                 params, pool_round = pools.get(round_index), round_index
                 meter.timings[f"{stage}/pool_build_s"] = time.perf_counter() - t0  # waiting included
+                if new_carry is not None and round_index > 0 and update == round_index * cfg.pool.refresh_every + 1:
+                    carry = new_carry(params, round_index)
             t0 = time.perf_counter()
             state, metrics, carry = step_fn(params, state, carry)
             if update == start + 1:
                 jax.block_until_ready(state.params)
                 meter.timings[f"{stage}/first_update_s"] = time.perf_counter() - t0  # compilation included
             if update % cfg.run.log_every == 0 or update == total or validates(cfg, update, total):
+                if probe is not None and validates(cfg, update, total):
+                    metrics = {**metrics, **probe(params, state, update)}
                 plain = job.log(stage, update, meter.complete(job, update, total, state, metrics))
                 job.check_finite(stage, update, plain)
                 bar.set_postfix(short_postfix(plain, shown + (f"{stage}/sps", "eval/success")))
@@ -371,8 +436,9 @@ class Meter:
 
     def __init__(self, stage: str, cfg: Config):
         self.stage, self.cfg, self.tick, self.timings = stage, cfg, time.perf_counter(), {}
-        self.steps_per_update = (cfg.bc.num_envs * cfg.bc.clip_len if stage == "bc"
-                                 else cfg.ppo.num_envs * cfg.ppo.rollout_len)
+        self.steps_per_update = {"bc": cfg.bc.num_envs * cfg.bc.clip_len,
+                                 "dagger": cfg.dagger.num_envs * cfg.dagger.rollout_len,
+                                 "ppo": cfg.ppo.num_envs * cfg.ppo.rollout_len}[stage]
 
     def complete(self, job: Job, update: int, total: int, state: TrainState, metrics: dict) -> dict:
         logged = update % self.cfg.run.log_every == 0 or update == total
@@ -425,6 +491,8 @@ def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: boo
                     loc_variables = run_pretrain(job, loc_variables)
                 elif stage == "bc":
                     variables, loc_variables = run_bc(job, variables, loc_variables)
+                elif stage == "dagger":
+                    variables, loc_variables = run_dagger(job, variables, loc_variables)
                 else:
                     variables, loc_variables = run_ppo(job, variables, loc_variables)
                 job.resume_meta = None

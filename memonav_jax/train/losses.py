@@ -59,18 +59,24 @@ def auxiliary_losses(have_been_logit, distance_logit, have_been, target_score, w
     return (bce * weight).sum() / denom, (mse * weight).sum() / denom
 
 
-def ppo_losses(logits, value, action, old_log_prob, old_value, advantages, returns, clip: float):
+def ppo_losses(logits, value, action, old_log_prob, old_value, advantages, returns, clip: float,
+               value_clip: float | None = None):
     """The clipped PPO policy and value losses and the entropy, all (T, B) in, scalars out.
 
-    The value loss is clipped around the rollout's value as in the reference (§10.3).
+    The value loss is clipped to ±value_clip around the rollout's value as in the reference (§10.3);
+    value_clip is in the returns' units (None: the policy's `clip`; 0: no value clipping).
     Returns a dict: policy, value, entropy, approx_kl, clip_fraction.
     """
+    value_clip = clip if value_clip is None else value_clip
     log_prob = categorical_log_prob(logits, action)
     ratio = jnp.exp(log_prob - old_log_prob)
     unclipped = ratio * advantages
     clipped = jnp.clip(ratio, 1.0 - clip, 1.0 + clip) * advantages
-    value_clipped = old_value + jnp.clip(value - old_value, -clip, clip)
-    value_loss = 0.5 * jnp.maximum(jnp.square(value - returns), jnp.square(value_clipped - returns)).mean()
+    value_loss = jnp.square(value - returns)
+    if value_clip > 0:
+        value_clipped = old_value + jnp.clip(value - old_value, -value_clip, value_clip)
+        value_loss = jnp.maximum(value_loss, jnp.square(value_clipped - returns))
+    value_loss = 0.5 * value_loss.mean()
     return {
         "policy": -jnp.minimum(unclipped, clipped).mean(),
         "value": value_loss,
@@ -78,6 +84,20 @@ def ppo_losses(logits, value, action, old_log_prob, old_value, advantages, retur
         "approx_kl": ((ratio - 1.0) - (log_prob - old_log_prob)).mean(),
         "clip_fraction": (jnp.abs(ratio - 1.0) > clip).astype(jnp.float32).mean(),
     }
+
+
+def decayed(coef: float, decay_updates: int, update) -> jnp.ndarray:
+    """() coef · max(0, 1 − update / decay_updates); the constant coef when decay_updates is 0."""
+    if decay_updates <= 0:
+        return jnp.float32(coef)
+    return jnp.float32(coef) * jnp.maximum(0.0, 1.0 - jnp.asarray(update, jnp.float32) / decay_updates)
+
+
+def zero_outside(grads: dict, name: str, when) -> dict:
+    """grads (a params dict) with every leaf outside its top-level entry `name` zeroed where
+    `when` () bool is True (value-only updates: name = "critic")."""
+    zero = lambda g: jnp.where(when, jnp.zeros_like(g), g)
+    return {k: v if k == name else jax.tree_util.tree_map(zero, v) for k, v in grads.items()}
 
 
 def behaviour_cloning_loss(logits, expert_action, weight):

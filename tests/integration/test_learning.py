@@ -1,38 +1,75 @@
-"""Learning, shown: behaviour cloning on a trivial scene beats the random policy by a wide margin."""
+"""Learning, shown: on the trivial 4 m room the imitation recipe (random-phase BC with STOP
+up-weighted, then DAgger) finds its goal, and stops near it rather than by a clock."""
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import pytest
 
 from memonav_jax import world
+from memonav_jax.acting import imitation
 from memonav_jax.acting.actor import Actor
+from memonav_jax.env import metrics
+from memonav_jax.env.geodesic import STOP
 from memonav_jax.evaluate.batch import evaluate_pool
-from memonav_jax.train import bc
+from memonav_jax.train import bc, dagger
 from memonav_jax.train import job as job_lib
 from memonav_jax.train.state import new_train_state
 from tests.helpers import tiny_config
 
-pytestmark = pytest.mark.slow
+BC_UPDATES, DAGGER_UPDATES = 600, 100
+EVAL_STEPS = 40
 
-UPDATES = 600
+
+def train(cfg, actor, params, state):
+    streams = bc.initial_streams(actor, cfg.bc, params, jax.random.PRNGKey(3))
+    bc_step = jax.jit(lambda s, c: bc.bc_update(actor, cfg.bc, params, s, c))
+    for _ in range(BC_UPDATES):
+        state, streams, bc_metrics = bc_step(state, streams)
+    state = new_train_state(state.variables, state.loc_variables, dagger.dagger_optimizer(cfg.dagger),
+                            jax.random.PRNGKey(4))
+    carry = actor.initial_carry(params, jax.random.PRNGKey(5), cfg.dagger.num_envs)
+    dagger_step = jax.jit(lambda s, c: dagger.dagger_update(actor, cfg.dagger, params, s, c))
+    for _ in range(DAGGER_UPDATES):
+        state, carry, _ = dagger_step(state, carry)
+    return state, bc_metrics
 
 
-def test_bc_success_rises_well_above_the_random_policy():
-    cfg = tiny_config("bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "env.max_steps=40", "agent.dropout=0.0")
+def stop_probability_by_distance(actor, state, params) -> dict:
+    """stop/... diagnostics of the policy's own rollouts (no expert action executed)."""
+    carry = actor.initial_carry(params, jax.random.PRNGKey(6), params.num_episodes)
+    run = jax.jit(lambda c: imitation.learner_segment(actor, state.variables, state.loc_variables, params, c,
+                                                      jax.random.PRNGKey(7), EVAL_STEPS, 0.0, "end"))
+    _, segment, _, _ = run(carry)
+    distance = imitation.segment_distance(actor, params, segment.records)
+    return metrics.stop_diagnostics(segment.stop_prob, segment.learner_action == STOP, distance,
+                                    actor.env.config.success_distance, jnp.ones_like(distance, bool))
+
+
+def pooled(diag: dict, buckets: tuple[str, ...]) -> float:
+    steps = sum(float(diag[f"stop/steps_{b}"]) for b in buckets)
+    return sum(float(diag[f"stop/p_stop_{b}"]) * float(diag[f"stop/steps_{b}"]) for b in buckets) / max(steps, 1.0)
+
+
+@pytest.mark.slow
+def test_the_recipe_finds_the_goal_by_recognising_it():
+    cfg = tiny_config("bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "bc.stop_weight=3.0",
+                      "dagger.num_envs=16", "dagger.rollout_len=24", "dagger.lr=1e-3", "dagger.beta_updates=50",
+                      "dagger.noise=false", f"env.max_steps={EVAL_STEPS}", "agent.dropout=0.0")
     env = world.make_env(cfg)
     actor = Actor(env, cfg.agent)
     bank = world.scene_bank(cfg, "train")
-    train_params = world.episode_params(env, bank, "1goal_easy", 32, 0)
+    train_params = world.episode_params(env, bank, "1goal_easy", 64, 0)
     eval_params = world.episode_params(env, bank, "1goal_easy", 32, 1)
     variables = job_lib.fresh_policy(cfg, jax.random.PRNGKey(0))
     loc = job_lib.fresh_loc(actor, cfg, jax.random.PRNGKey(1))
     state = new_train_state(variables, loc, bc.bc_optimizer(cfg.bc), jax.random.PRNGKey(2))
-    # the untrained actor's logits are ~0 (orthogonal init, gain 0.01): sampling from it is the random policy
-    random_policy = evaluate_pool(actor, state.variables, loc, eval_params, jax.random.PRNGKey(5))["success"].mean()
-    update = jax.jit(lambda p, s: bc.bc_update(actor, cfg.bc, p, s))
-    for _ in range(UPDATES):
-        state, metrics = update(train_params, state)
-    assert float(metrics["bc/accuracy"]) > 0.7
-    trained = evaluate_pool(actor, state.variables, loc, eval_params, jax.random.PRNGKey(5), greedy=True)
-    assert trained["success"].mean() >= random_policy + 0.15, (trained["success"].mean(), random_policy)
+    state, bc_metrics = train(cfg, actor, train_params, state)
+    assert float(bc_metrics["bc/accuracy"]) > 0.7
+    greedy = evaluate_pool(actor, state.variables, loc, eval_params, jax.random.PRNGKey(5), greedy=True)
+    success = float(greedy["success"].mean())
+    diag = stop_probability_by_distance(actor, state, eval_params)
+    near, far = pooled(diag, ("lt_0.5m", "0.5_1m")), pooled(diag, ("gt_2m",))
+    assert success >= 0.5, (success, near, far)
+    assert near >= 3 * far, (success, near, far)

@@ -1,0 +1,70 @@
+"""On-policy imitation (DAgger): the learner acts, the in-env expert labels every visited state.
+
+Each update continues every env's rollout for `rollout_len` steps (actuation noise on when the job
+gives this stage a noisy env, as at evaluation).  Per step and env the expert's action is executed
+with probability β (`beta_at`, linear from `beta_start` to `beta_end` over `beta_updates`), else the
+policy's sampled action; a wrong learner STOP is handled by `wrong_stop` and counted.  The memory,
+the LSTM and the previous-action input are built from the executed (the learner's own) trajectory.
+The loss is the class-weighted CE against the expert's labels, the auxiliary losses, and the
+critic's squared error against these rollouts' GAE returns, so PPO starts with a trained value head.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from memonav_jax.acting import imitation
+from memonav_jax.acting.actor import Actor, RolloutCarry
+from memonav_jax.config import DAggerConfig
+from memonav_jax.env.geodesic import STOP
+from memonav_jax.env.navenv import EnvParams
+from memonav_jax.train import bc, losses
+from memonav_jax.train.ppo import episode_metrics
+from memonav_jax.train.state import TrainState, apply_gradients
+
+
+def dagger_optimizer(cfg: DAggerConfig) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+
+
+def beta_at(cfg: DAggerConfig, update) -> jnp.ndarray:
+    """() β of update `update` (0-based): beta_start → beta_end linearly over beta_updates, then flat."""
+    frac = jnp.clip(jnp.asarray(update, jnp.float32) / max(cfg.beta_updates, 1), 0.0, 1.0)
+    return jnp.float32(cfg.beta_start) + frac * jnp.float32(cfg.beta_end - cfg.beta_start)
+
+
+def dagger_loss(params, state: TrainState, actor: Actor, cfg: DAggerConfig, env_params: EnvParams, start,
+                segment: imitation.LabelledSegment, returns, key):
+    """Weighted CE against the expert labels + aux + value_coef · ½ (V − return)² over (T, B)."""
+    variables = {"params": params, "batch_stats": state.batch_stats}
+    out = actor.replay(variables, env_params, start, segment.records, key, train=True, remat=cfg.remat)
+    parts = bc.imitation_parts(out, segment.expert_action, segment.records, cfg.stop_weight)
+    parts.update(bc.stop_parts(actor, env_params, segment.records, out.logits, segment.learner_action == STOP))
+    parts["value"] = 0.5 * jnp.square(out.value - returns).mean()
+    total = (parts["action_ce"] + cfg.value_coef * parts["value"]
+             + cfg.aux_coef * (parts["have_been"] + parts["distance"]))
+    return total, parts
+
+
+def dagger_update(actor: Actor, cfg: DAggerConfig, env_params: EnvParams, state: TrainState, carry: RolloutCarry):
+    """One DAgger update. Returns (state, carry, metrics dict of scalars with 'dagger/...' keys)."""
+    key, k_roll, k_loss = jax.random.split(state.key, 3)
+    beta = beta_at(cfg, state.update)
+    start = carry.agent_state
+    state = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, carry.env_state.obs))
+    carry, segment, stats, last_value = imitation.learner_segment(
+        actor, state.variables, state.loc_variables, env_params, carry, k_roll, cfg.rollout_len, beta, cfg.wrong_stop)
+    rec = segment.records
+    _, returns = losses.gae(rec.reward, rec.value, rec.done, last_value, cfg.gamma, cfg.gae_lambda)
+    grads, parts = jax.grad(dagger_loss, has_aux=True)(state.params, state, actor, cfg, env_params, start,
+                                                       segment, returns, k_loss)
+    parts["grad_norm"] = optax.global_norm(grads)
+    state = apply_gradients(state, grads, dagger_optimizer(cfg))
+    metrics = {f"dagger/{k}": v for k, v in parts.items()}
+    metrics["dagger/beta"] = beta
+    metrics["dagger/wrong_stops"] = segment.wrong_stop.sum().astype(jnp.float32)
+    metrics["dagger/expert_executed"] = (rec.action == segment.expert_action).mean()
+    metrics.update({k.replace("train/", "dagger/"): v for k, v in episode_metrics(stats, rec).items()})
+    return state.replace(update=state.update + 1, key=key), actor.shard(carry), metrics
