@@ -321,15 +321,14 @@ def run_bc(job: Job, variables, loc_variables):
     cfg, bcfg = job.cfg, job.cfg.bc
     state = new_train_state(variables, loc_variables, bc.bc_optimizer(bcfg), jax.random.fold_in(job.key, 2))
     params0 = job.stage_pool("bc", 0)
-    new_streams = jax.jit(lambda p, r: bc.initial_streams(job.actor, bcfg, p, jax.random.fold_in(jax.random.fold_in(job.key, 20), r)),
-                          static_argnums=1)
+    new_streams = jax.jit(lambda p, r: bc.initial_streams(job.actor, bcfg, p, jax.random.fold_in(jax.random.fold_in(job.key, 20), r)))
     streams = new_streams(params0, 0)
     start = 0
     if job.resume_for("bc"):
         (state, streams), start = job.restore("bc", (state, streams))
     update = jax.jit(lambda p, s, c: bc.bc_update(job.actor, bcfg, p, s, c))
-    fresh = job.params_for(0, 8, job.train_bank, cfg.pool.imitation_kind, cfg.pool.size)
-    probe = jax.jit(lambda p, s, k: bc.pool_ce(job.actor, bcfg, p, fresh, s, k))
+    fresh = job.params_for(0, 8, job.train_bank, cfg.pool.imitation_kind, cfg.pool.size) if cfg.eval.every else None
+    probe = jax.jit(lambda p, f, s, k: bc.pool_ce(job.actor, bcfg, p, f, s, k))
 
     def step_fn(p, s, c):
         s, c, m = update(p, s, c)
@@ -337,7 +336,7 @@ def run_bc(job: Job, variables, loc_variables):
 
     return policy_loop(job, "bc", bcfg.updates, start, state, step_fn, streams, ("bc/action_ce", "bc/accuracy"),
                        ready_pools={0: params0}, new_carry=new_streams,
-                       probe=lambda p, s, u: probe(p, s, jax.random.PRNGKey(u)))
+                       probe=lambda p, s, u: probe(p, fresh, s, jax.random.PRNGKey(u)))
 
 
 def run_dagger(job: Job, variables, loc_variables):
@@ -346,8 +345,8 @@ def run_dagger(job: Job, variables, loc_variables):
     actor = job.actor_for(dcfg.noise)
     state = new_train_state(variables, loc_variables, dagger.dagger_optimizer(dcfg), jax.random.fold_in(job.key, 5))
     params0 = job.stage_pool("dagger", 0)
-    new_carry = jax.jit(lambda p, r: actor.initial_carry(p, jax.random.fold_in(jax.random.fold_in(job.key, 50), r), dcfg.num_envs),
-                        static_argnums=1)
+    new_carry = jax.jit(lambda p, r: actor.initial_carry(p, jax.random.fold_in(jax.random.fold_in(job.key, 50), r),
+                                                         dcfg.num_envs))
     carry = new_carry(params0, 0)
     start = 0
     if job.resume_for("dagger"):
@@ -369,8 +368,8 @@ def run_ppo(job: Job, variables, loc_variables):
     actor = job.actor_for(pcfg.noise)
     state = new_train_state(variables, loc_variables, ppo.ppo_optimizer(pcfg), jax.random.fold_in(job.key, 3))
     params0 = job.stage_pool("ppo", 0)
-    new_carry = jax.jit(lambda p, r: actor.initial_carry(p, jax.random.fold_in(job.key, 4) if r == 0 else jax.random.fold_in(jax.random.fold_in(job.key, 40), r), pcfg.num_envs),
-                        static_argnums=1)
+    new_carry = jax.jit(lambda p, r: actor.initial_carry(p, jax.random.fold_in(jax.random.fold_in(job.key, 4), r),
+                                                         pcfg.num_envs))
     carry = new_carry(params0, 0)
     start = 0
     if job.resume_for("ppo"):
