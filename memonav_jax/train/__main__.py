@@ -54,7 +54,6 @@ def main(argv=None) -> int:
     from memonav_jax import parallel
     from memonav_jax.train import job
 
-    quiet_xla_log()
     use_compilation_cache()
     parallel.initialize_distributed()
     try:
@@ -73,18 +72,6 @@ def main(argv=None) -> int:
         return 0
     print(f"done: {run_dir}")
     return 0
-
-
-def quiet_xla_log() -> None:
-    """Hides XLA's C++ log, whose "Very slow compile?" alarm is logged at error level in normal CPU runs
-    (XLA offers no switch for the alarm alone), unless TF_CPP_MIN_LOG_LEVEL is set: with
-    TF_CPP_MIN_LOG_LEVEL=0 XLA logs everything.  Python-side JAX warnings are untouched."""
-    if "TF_CPP_MIN_LOG_LEVEL" in os.environ:
-        return
-    from jax._src.lib import utils  # absl's threshold; JAX's public jax_logging_level also silences its Python loggers
-
-    if hasattr(utils, "absl_set_min_log_level"):
-        utils.absl_set_min_log_level(3)  # absl FATAL: the alarm (ERROR) and below are dropped
 
 
 def use_compilation_cache() -> None:
