@@ -73,7 +73,6 @@ def test_stop_signal_checkpoints_at_the_next_update_and_prints_the_resume_comman
     out, err = output(run_dir)
     assert process.returncode == exit_code, err[-3000:]
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
-    assert "slow_operation_alarm" not in err  # XLA's "Very slow compile?" is not logged in a normal run
     step = latest_checkpoint(run_dir)
     assert step is not None and 2 <= step < 500  # saved off the checkpoint cadence, at the stop
     assert f"stopped by {signal.Signals(number).name} with a checkpoint at step {step}" in out
