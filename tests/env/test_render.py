@@ -272,7 +272,7 @@ def load_bench():
 
 def test_bench_env_smoke(capsys, monkeypatch):
     bench = load_bench()
-    assert callable(bench.make_move(2))
+    assert callable(bench.make_move(3))
     # the physics compile costs ~1 min on 2 CPU cores; motion has its own tests, so step kinematically here
     kinematic = lambda substeps: lambda model, pose, action, key: pose + 0.01 * action  # noqa: E731
     monkeypatch.setattr(bench, "make_move", kinematic)
