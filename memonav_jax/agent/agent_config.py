@@ -56,6 +56,8 @@ class AgentConfig:
     compute_dtype:    dtype of the network's activations; parameters stay float32.
     replay:           "auto": training replays batch the map branch over time where that is exact
                       (`acting.replay.replay_mode`); "scan": always the step-by-step replay.
+    goal_match:       beyond the paper: the policy also gets the F_loc cosine similarity of the
+                      current view and of each memory node to the goal (map-based variants only).
     """
 
     variant: Variant = "memonav"
@@ -86,6 +88,7 @@ class AgentConfig:
     frames: int = 4
     compute_dtype: ComputeDtype = "float32"
     replay: ReplayChoice = "auto"
+    goal_match: bool = False
 
     def __post_init__(self):
         configlib.check_choices(self, "agent")
@@ -177,6 +180,9 @@ def _check_consistency(cfg: AgentConfig) -> None:
     if cfg.variant == "cnnlstm" and cfg.forgetting:
         raise ValueError("agent.variant='cnnlstm' has no map to forget from: drop agent.forgetting "
                          "(the preset sets false).")
+    if cfg.variant == "cnnlstm" and cfg.goal_match:
+        raise ValueError("agent.goal_match=true needs a map (its inputs are node-to-goal similarities): "
+                         "use agent.variant='memonav' or 'vgm', or drop agent.goal_match for cnnlstm.")
 
 
 _VARIANT_PRESETS: dict[str, dict[str, Any]] = {

@@ -39,6 +39,10 @@ Departures from the paper / reference code, with reasons:
   embeddings added to the encoded observations"), concat[e_goal, e_cur] → Linear(H); the last F of
   those (zeros before the episode start) → Linear(H) over their concatenation → ReLU → LSTM.
   Its aux heads read f_cur = e_cur and f_goal = e_goal.  Frames are H-sized (B, F, H).
+- goal_match (beyond the paper, off in the paper's configs): s_node = cos(m_i, F_loc(goal)) (0 on
+  slots not retained) is one more input column of the goal-fusion MLP of each node, and s_cur =
+  cos(F_loc(current), F_loc(goal)) one more input of the policy-fusion MLP; the goal's F_loc
+  embedding comes as obs["goal_loc"].  Off, the parameter tree is the paper model's.
 - The action is not sampled here: the caller samples from `logits` and stores the executed action
   with `state.replace(prev_action=action)` (teacher forcing feeds the expert's action instead).
 """
@@ -215,7 +219,7 @@ class MemoNavNet(nn.Module):
                      cfg.graph_gather, dtype=dtype)
 
     def __call__(self, obs: dict, state: AgentState, episode_start: jnp.ndarray, train: bool = False,
-                 forgetting: bool = False, update_stats: bool = False):
+                 forgetting: bool = False, update_stats: bool = False, loc_embedding=None):
         """One step for a batch.
 
         obs: rgb (B, H, W, 3) uint8, depth (B, H, W, 1) f32, goal_rgb, goal_depth (same shapes),
@@ -225,12 +229,14 @@ class MemoNavNet(nn.Module):
         zeroes the LSTM state, the previous action, the recurrent LTM and the frames.
         forgetting: honour memory.forgotten (else every valid node is retained).
         update_stats: update F_vis's input statistics (needs mutable=['batch_stats']).
-        Returns (PolicyOutput, RecurrentCarry).
+        loc_embedding: (B, D) F_loc embedding of the observation, read with obs["goal_loc"] (B, D)
+        only when cfg.goal_match.  Returns (PolicyOutput, RecurrentCarry).
         """
         e_cur, e_goal = self.encode(obs, update_stats)
         if self.cfg.has_map:
+            match = (loc_embedding, obs["goal_loc"]) if self.cfg.goal_match else None
             mapped = self.map_features(e_cur, e_goal, state.memory, state.step, state.ltm, episode_start, train,
-                                       forgetting)
+                                       forgetting, match)
             frames = state.frames
         else:
             projected = self.frame_input(e_cur, e_goal, state.step)
@@ -258,26 +264,34 @@ class MemoNavNet(nn.Module):
         return self.visual_encoder(rgb, depth)
 
     def map_features(self, e_cur, e_goal, memory: GraphMemory, step, ltm, episode_start, train: bool = False,
-                     forgetting: bool = False) -> "MapFeatures":
+                     forgetting: bool = False, match=None) -> "MapFeatures":
         """The map branch of one step (memonav, vgm): everything before the LSTM but the action.
 
         e_cur, e_goal (B, D); memory (B, M, ...) already updated with this observation; step (B,)
         int32; ltm (B, D) the recurrent LTM input (read only when ltm="recurrent"); episode_start
-        (B,) bool.  Depends on no recurrent state otherwise, so a replay can batch it over time.
+        (B,) bool.  match: (loc (B, D), goal_loc (B, D)) F_loc embeddings of the observation and the
+        goal when cfg.goal_match, else None.  Depends on no recurrent state otherwise, so a replay
+        can batch it over time.
         """
         mem = memory if forgetting else jax.vmap(graph_memory.restore_all)(memory)
         mask = jax.vmap(graph_memory.retained)(mem)
         adjacency = jax.vmap(graph_memory.retained_adjacency)(mem)
         time_code = sinusoidal_time_encoding(step[:, None] - mem.last_visit, self.cfg.embed_dim,
                                              self.cfg.time_table)
-        nodes = self.goal_fusion(mem.features + time_code, shared=e_goal)
+        node_input, fusion_extra = mem.features + time_code, []
+        if self.cfg.goal_match:
+            s_cur, s_node = goal_match_inputs(match[0], match[1], mem.features, mask)
+            node_input = jnp.concatenate([node_input, s_node[..., None].astype(node_input.dtype)], axis=-1)
+            fusion_extra = [s_cur[:, None]]
+        nodes = self.goal_fusion(node_input, shared=e_goal)
         nodes_out, ltm_out = self._working_memory(nodes, adjacency, mask, mem.last_visit, ltm,
                                                   episode_start, train)
         keys, key_mask = self._decoder_keys(nodes_out + time_code, ltm_out, mask)
         f_goal, goal_attention = self.goal_decoder(e_goal, keys, key_mask, train)
         f_cur, _ = self.cur_decoder(e_cur, keys, key_mask, train)
         goal_attention = goal_attention[:, 1:] if self.cfg.ltm_is_key else goal_attention
-        x = self.fusion(jnp.concatenate([f_cur, f_goal, e_cur], axis=-1))
+        x = self.fusion(jnp.concatenate([f_cur, f_goal, e_cur] + [s.astype(e_cur.dtype) for s in fusion_extra],
+                                        axis=-1))
         return MapFeatures(x=x, f_cur=f_cur, f_goal=f_goal, goal_attention=goal_attention.astype(jnp.float32),
                            ltm_out=ltm_out.astype(jnp.float32))
 
@@ -365,6 +379,21 @@ class MemoNavNet(nn.Module):
         )
 
 
+def goal_match_inputs(loc, goal_loc, node_features, retained):
+    """The goal_match similarities: loc, goal_loc (B, D) F_loc embeddings of the observation and
+    the goal; node_features (B, M, D) the memory's (unit) F_loc embeddings; retained (B, M) bool.
+
+    -> (s_cur (B,) = cos(loc, goal_loc), s_node (B, M) = cos(node, goal_loc), 0 where not retained)
+    float32.
+    """
+    unit = lambda x: x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+    goal = unit(jnp.asarray(goal_loc, jnp.float32))
+    s_cur = jnp.sum(unit(jnp.asarray(loc, jnp.float32)) * goal, axis=-1)
+    s_node = jnp.einsum("bmd,bd->bm", unit(node_features.astype(jnp.float32)), goal,
+                        precision=jax.lax.Precision.HIGHEST)
+    return s_cur, jnp.where(retained, s_node, 0.0)
+
+
 def random_retained_node(key, nodes: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
     """A uniformly chosen retained row of nodes (B, M, D) per env (zeros where none): -> (B, D)."""
     logits = jnp.where(mask, 0.0, -jnp.inf)
@@ -392,12 +421,16 @@ def initial_agent_state(cfg: AgentConfig, batch: int) -> AgentState:
     )
 
 
-def dummy_observation(batch: int, obs_shape: tuple[int, int]) -> dict:
-    """An all-zero obs dict for `batch` panoramas of obs_shape (H, W)."""
+def dummy_observation(batch: int, obs_shape: tuple[int, int], goal_loc_dim: int | None = None) -> dict:
+    """An all-zero obs dict for `batch` panoramas of obs_shape (H, W), with a zero
+    goal_loc (B, goal_loc_dim) when goal_loc_dim is given (cfg.goal_match)."""
     height, width = _checked_obs_shape(obs_shape)
     rgb = jnp.zeros((batch, height, width, 3), jnp.uint8)
     depth = jnp.zeros((batch, height, width, 1), jnp.float32)
-    return {"rgb": rgb, "depth": depth, "goal_rgb": rgb, "goal_depth": depth}
+    obs = {"rgb": rgb, "depth": depth, "goal_rgb": rgb, "goal_depth": depth}
+    if goal_loc_dim is not None:
+        obs["goal_loc"] = jnp.zeros((batch, goal_loc_dim), jnp.float32)
+    return obs
 
 
 def init_params(cfg: AgentConfig, key, obs_shape: tuple[int, int] = (64, 252)) -> dict:
@@ -405,7 +438,11 @@ def init_params(cfg: AgentConfig, key, obs_shape: tuple[int, int] = (64, 252)) -
     k_params, k_dropout, k_ltm = jax.random.split(key, 3)
     state = initial_agent_state(cfg, 1)
     rngs = {"params": k_params, "dropout": k_dropout, "ltm": k_ltm}
-    return MemoNavNet(cfg).init(rngs, dummy_observation(1, obs_shape), state, jnp.ones((1,), bool))
+    if not cfg.goal_match:
+        return MemoNavNet(cfg).init(rngs, dummy_observation(1, obs_shape), state, jnp.ones((1,), bool))
+    obs = dummy_observation(1, obs_shape, cfg.embed_dim)
+    loc = jnp.zeros((1, cfg.embed_dim), jnp.float32)
+    return MemoNavNet(cfg).init(rngs, obs, state, jnp.ones((1,), bool), loc_embedding=loc)
 
 
 def agent_step(params: dict, state: AgentState, obs: dict, loc_embedding, episode_start, goal_changed,
@@ -413,7 +450,7 @@ def agent_step(params: dict, state: AgentState, obs: dict, loc_embedding, episod
     """One pure agent step for a batch of B envs.
 
     params: the variables {'params', 'batch_stats'}.  state: AgentState of the previous step.
-    obs: see `MemoNavNet.__call__`.  loc_embedding: (B, D) F_loc embedding of obs (ignored, may be
+    obs: see `MemoNavNet.__call__` (with goal_match, obs["goal_loc"] (B, D) too).  loc_embedding: (B, D) F_loc embedding of obs (ignored, may be
     None, for cnnlstm).  episode_start, goal_changed: (B,) bool.  key: PRNG key (dropout when
     train; the random_node LTM).  train, forgetting: static Python bools; forgetting None →
     cfg.forgetting_active(train).  Order: step_memory (localise; reset at episode start; restore
@@ -431,7 +468,8 @@ def agent_step(params: dict, state: AgentState, obs: dict, loc_embedding, episod
         memory = update_memory(memory, loc_embedding, step, episode_start, goal_changed, cfg)
     current = state.replace(memory=memory, step=step)
     out, carry = MemoNavNet(cfg).apply(params, obs, current, episode_start, train=train,
-                                       forgetting=forgetting, rngs=step_rngs(key, train))
+                                       forgetting=forgetting, rngs=step_rngs(key, train),
+                                       loc_embedding=loc_embedding if cfg.goal_match else None)
     if forgetting:
         memory = jax.vmap(graph_memory.forget_lowest, in_axes=(0, 0, None))(
             memory, out.goal_attention, cfg.forget_fraction)
@@ -484,6 +522,8 @@ def _checked_flags(state: AgentState, episode_start, goal_changed):
 
 
 def _check_obs(obs: dict, batch: int, cfg: AgentConfig) -> None:
+    if cfg.goal_match:
+        _check_goal_loc(obs, batch, cfg)
     if "embedding" in obs:
         for k in ("embedding", "goal_embedding"):
             if k not in obs or obs[k].shape != (batch, cfg.embed_dim):
@@ -506,6 +546,14 @@ def _check_obs(obs: dict, batch: int, cfg: AgentConfig) -> None:
     if "goal_embedding" in obs and obs["goal_embedding"].shape != (batch, cfg.embed_dim):
         raise ValueError(f"obs['goal_embedding'] must be (B, D) = {(batch, cfg.embed_dim)}, got "
                          f"{obs['goal_embedding'].shape}.")
+
+
+def _check_goal_loc(obs: dict, batch: int, cfg: AgentConfig) -> None:
+    want = (batch, cfg.embed_dim)
+    got = jnp.shape(obs["goal_loc"]) if "goal_loc" in obs else None
+    if got != want:
+        raise ValueError(f"agent.goal_match=true needs obs['goal_loc'], the (B, D) = {want} F_loc embeddings of "
+                         f"the goal panoramas (`Actor.localise_goals`), got {'nothing' if got is None else got}.")
 
 
 def _checked_obs_shape(obs_shape) -> tuple[int, int]:

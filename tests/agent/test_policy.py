@@ -501,3 +501,59 @@ def test_parameter_counts_at_paper_sizes():
     assert vgm["graph"] == 3 * dense(512, 512) and "ltm_token" not in vgm
     table = summary.format_table(summary.summary_rows({"memonav": variant_config("memonav")}, (64, 252)))
     assert "visual_encoder" in table and f"{sum(counts.values()) - counts['(batch_stats)']:,}" in table
+
+
+# ---- goal_match (beyond the paper) ------------------------------------------------------------
+
+
+def test_goal_match_similarities_of_hand_made_embeddings():
+    goal = jnp.array([[2.0, 0.0, 0.0, 0.0]])
+    loc = jnp.array([[3.0, 4.0, 0.0, 0.0]])  # cos 0.6, not unit length
+    s2 = np.sqrt(0.5)
+    nodes = jnp.array([[[1.0, 0, 0, 0], [0, 1.0, 0, 0], [-1.0, 0, 0, 0], [s2, s2, 0, 0], [1.0, 0, 0, 0]]])
+    retained = jnp.array([[True, True, True, True, False]])  # the last slot is forgotten or padded
+    s_cur, s_node = policy.goal_match_inputs(loc, goal, nodes, retained)
+    np.testing.assert_allclose(s_cur, [0.6], atol=1e-6)
+    np.testing.assert_allclose(s_node, [[1.0, 0.0, -1.0, s2, 0.0]], atol=1e-6)
+
+
+def test_goal_match_off_keeps_the_paper_parameter_tree():
+    shapes = lambda cfg: jax.tree_util.tree_map(
+        lambda x: x.shape, jax.eval_shape(lambda k: policy.init_params(cfg, k, OBS), jax.random.PRNGKey(0)))
+    d = SMALL["embed_dim"]
+    paper, matched = shapes(small("memonav")), shapes(small("memonav", goal_match=True))
+    assert paper["params"]["goal_fusion"]["dense0"]["kernel"] == (2 * d, d)  # [m_i + PE, e_goal]
+    assert paper["params"]["fusion"]["dense0"]["kernel"] == (3 * d, 2 * d)  # [f_cur, f_goal, e_cur]
+    assert jax.tree_util.tree_structure(paper) == jax.tree_util.tree_structure(matched)
+    grown = {jax.tree_util.keystr(path): (a, b) for (path, a), b in zip(
+        jax.tree_util.tree_leaves_with_path(paper, is_leaf=lambda x: isinstance(x, tuple)),
+        jax.tree_util.tree_leaves(matched, is_leaf=lambda x: isinstance(x, tuple))) if a != b}
+    assert grown == {"['params']['goal_fusion']['dense0']['kernel']": ((2 * d, d), (2 * d + 1, d)),
+                     "['params']['fusion']['dense0']['kernel']": ((3 * d, 2 * d), (3 * d + 1, 2 * d))}
+
+
+def test_goal_match_is_refused_for_cnnlstm_and_needs_goal_loc():
+    with pytest.raises(ValueError, match="goal_match"):
+        small("cnnlstm", goal_match=True)
+    cfg = small("memonav", goal_match=True)
+    state = policy.initial_agent_state(cfg, B)
+    loc = jnp.asarray(random_units(1, (B, cfg.embed_dim)))
+    with pytest.raises(ValueError, match="goal_loc"):
+        policy.agent_step(variables_of(cfg), state, random_obs(0), loc, jnp.ones(B, bool), jnp.zeros(B, bool), cfg,
+                          jax.random.PRNGKey(0))
+
+
+def test_goal_match_reads_only_the_cosines_to_the_goal():
+    cfg = small("memonav", goal_match=True)
+    variables, state = variables_of(cfg), filled_state(cfg, 3)
+    obs = random_obs(5)
+    loc = jnp.asarray(random_units(6, (B, cfg.embed_dim)))
+    goal_loc = jnp.asarray(random_units(7, (B, cfg.embed_dim)))
+    net = policy.MemoNavNet(cfg)
+    run = jax.jit(lambda g, l: net.apply(variables, {**obs, "goal_loc": g}, state, jnp.zeros(B, bool),
+                                         forgetting=True, loc_embedding=l, rngs={"ltm": jax.random.PRNGKey(0)})[0])
+    base = run(goal_loc, loc)
+    np.testing.assert_allclose(run(3.0 * goal_loc, 0.5 * loc).logits, base.logits, rtol=1e-5, atol=1e-6)
+    other_goal = jnp.asarray(random_units(8, (B, cfg.embed_dim)))
+    assert float(jnp.abs(run(other_goal, loc).logits - base.logits).max()) > 1e-4
+    assert float(jnp.abs(run(goal_loc, -loc).logits - base.logits).max()) > 1e-4  # s_cur reaches the policy
