@@ -41,33 +41,45 @@ def replay_mode(cfg: AgentConfig, train: bool) -> ReplayMode:
 
 
 def parallel_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState, records, frames: jnp.ndarray,
-                    goals: jnp.ndarray, key, train: bool = True, remat: bool = True) -> policy.PolicyOutput:
+                    goals: jnp.ndarray, key, train: bool = True, remat: bool = True,
+                    goal_locs: jnp.ndarray | None = None) -> policy.PolicyOutput:
     """The agent's outputs (T, B, ...) along a stored segment, the map branch batched over time.
 
     start: AgentState (B, ...) before the segment; records: StepRecord (T, B) (loc, episode_start,
     goal_changed, action are read); frames, goals: (T, B, D) F_vis embeddings of the current and
-    goal panoramas; key: split into one key per step as the step-by-step replay does.
+    goal panoramas; key: split into one key per step as the step-by-step replay does; goal_locs:
+    (T, B, D) F_loc embeddings of each step's goal, required with cfg.goal_match (else unused).
     """
     if replay_mode(cfg, train) != "parallel":
         raise ValueError(f"the parallel replay is not exact for this config (ltm={cfg.ltm!r}, forgetting "
                          f"active={cfg.forgetting_active(train)}, replay={cfg.replay!r}); use the scan replay.")
+    _check_goal_locs(cfg, goal_locs, records.loc.shape)
     keys = jax.random.split(key, records.action.shape[0])
-    branch = map_branch if cfg.has_map else frame_branch
-    mapped = branch(cfg, variables, start, records, frames, goals, keys, train, remat)
+    if cfg.has_map:
+        mapped = map_branch(cfg, variables, start, records, frames, goals, keys, train, remat, goal_locs)
+    else:
+        mapped = frame_branch(cfg, variables, start, records, frames, goals, keys, train, remat)
     prev_action = jnp.concatenate([start.prev_action[None], records.action[:-1]], axis=0)
     x = lstm_over_time(cfg, variables, start, mapped.x, prev_action, records.episode_start)
     return jax.vmap(lambda h, m: MemoNavNet(cfg).apply(variables, h, m, method=MemoNavNet.heads))(x, mapped)
 
 
 def scan_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState, records, frames: jnp.ndarray,
-                goals: jnp.ndarray, key, train: bool = True, remat: bool = True) -> policy.PolicyOutput:
+                goals: jnp.ndarray, key, train: bool = True, remat: bool = True,
+                goal_locs: jnp.ndarray | None = None) -> policy.PolicyOutput:
     """The step-by-step replay: `policy.agent_step` in a `lax.scan` over the segment (T, B).
 
     Arguments as `parallel_replay`; valid for every config (forgetting, recurrent LTM included).
     """
+    _check_goal_locs(cfg, goal_locs, records.loc.shape)
+    if goal_locs is None:
+        goal_locs = jnp.zeros(records.loc.shape[:2] + (0,), jnp.float32)
+
     def body(state, xs):
-        rec, frame, goal, k = xs
+        rec, frame, goal, goal_loc, k = xs
         obs = {"embedding": frame, "goal_embedding": goal}
+        if cfg.goal_match:
+            obs["goal_loc"] = goal_loc
         out, state = policy.agent_step(variables, state, obs, rec.loc, rec.episode_start, rec.goal_changed,
                                        cfg, k, train=train)
         return state.replace(prev_action=rec.action), out
@@ -75,7 +87,14 @@ def scan_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState, rec
     if remat:
         body = jax.checkpoint(body)
     keys = jax.random.split(key, records.action.shape[0])
-    return jax.lax.scan(body, start, (records, frames, goals, keys))[1]
+    return jax.lax.scan(body, start, (records, frames, goals, goal_locs, keys))[1]
+
+
+def _check_goal_locs(cfg: AgentConfig, goal_locs, loc_shape) -> None:
+    if cfg.goal_match and (goal_locs is None or goal_locs.shape != tuple(loc_shape)):
+        got = None if goal_locs is None else goal_locs.shape
+        raise ValueError(f"agent.goal_match=true: the replay needs goal_locs, the (T, B, D) = {tuple(loc_shape)} "
+                         f"F_loc embeddings of each step's goal, got {got}.")
 
 
 def chunk_steps(steps: int, batch: int) -> int:
@@ -83,7 +102,7 @@ def chunk_steps(steps: int, batch: int) -> int:
     return max(1, min(steps, STEPS_PER_CHUNK // batch))
 
 
-def map_branch(cfg, variables, start, records, frames, goals, keys, train, remat) -> MapFeatures:
+def map_branch(cfg, variables, start, records, frames, goals, keys, train, remat, goal_locs=None) -> MapFeatures:
     """memonav / vgm: `MemoNavNet.map_features` of every step, memories gathered from the tables."""
     tables = memory_tables.build_tables(start.memory, start.step, records.loc, records.episode_start,
                                         records.goal_changed, cfg.memory_config())
@@ -91,14 +110,17 @@ def map_branch(cfg, variables, start, records, frames, goals, keys, train, remat
     net = MemoNavNet(cfg)
 
     def one_step(xs):
-        table, e_cur, e_goal, episode_start, k = xs
+        table, e_cur, e_goal, episode_start, k, loc, goal_loc = xs
         memory = memory_tables.memory_at(table, sources)
+        match = (loc, goal_loc) if cfg.goal_match else None
         return net.apply(variables, e_cur, e_goal, memory, table.step, start.ltm, episode_start, train, False,
-                         rngs=policy.step_rngs(k, train), method=MemoNavNet.map_features)
+                         match, rngs=policy.step_rngs(k, train), method=MemoNavNet.map_features)
 
     fn = jax.checkpoint(one_step) if remat else one_step
     steps, batch = records.action.shape
-    return jax.lax.map(fn, (tables, frames, goals, records.episode_start, keys),
+    if goal_locs is None:
+        goal_locs = jnp.zeros((steps, batch, 0), jnp.float32)
+    return jax.lax.map(fn, (tables, frames, goals, records.episode_start, keys, records.loc, goal_locs),
                        batch_size=chunk_steps(steps, batch))
 
 

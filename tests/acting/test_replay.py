@@ -42,21 +42,30 @@ def _embeddings(key, steps: int, dim: int):
     return jax.random.normal(k_frame, (steps, ENVS, dim)), jax.random.normal(k_goal, (steps, ENVS, dim))
 
 
+def _goal_locs(cfg, key, records: StepRecord):
+    """(T, B, D) goal F_loc embeddings near the segment's own embeddings (goal_match), else None."""
+    if not cfg.goal_match:
+        return None
+    return records.loc[::-1] + 0.5 * jax.random.normal(key, records.loc.shape)
+
+
 def _mid_episode_start(cfg, variables, key) -> policy.AgentState:
     """The agent state after WARMUP acting steps (forgetting as at evaluation, as PPO rollouts act)."""
     records = _records(jax.random.fold_in(key, 1), WARMUP, cfg.embed_dim, first_is_start=True)
     frames, goals = _embeddings(jax.random.fold_in(key, 2), WARMUP, cfg.embed_dim)
+    goal_locs = _goal_locs(cfg, jax.random.fold_in(key, 8), records)
+    goal_locs = frames if goal_locs is None else goal_locs  # unread without goal_match
 
     def act(state, xs):
-        rec, frame, goal, k = xs
-        obs = {"embedding": frame, "goal_embedding": goal}
+        rec, frame, goal, goal_loc, k = xs
+        obs = {"embedding": frame, "goal_embedding": goal, "goal_loc": goal_loc}
         _, state = policy.agent_step(variables, state, obs, rec.loc, rec.episode_start, rec.goal_changed, cfg, k,
                                      train=False)
         return state.replace(prev_action=rec.action), None
 
     keys = jax.random.split(key, WARMUP)
     run = jax.jit(lambda xs: jax.lax.scan(act, policy.initial_agent_state(cfg, ENVS), xs)[0])
-    return run((records, frames, goals, keys))
+    return run((records, frames, goals, goal_locs, keys))
 
 
 PARALLEL_CONFIGS = {
@@ -68,6 +77,7 @@ PARALLEL_CONFIGS = {
     "gcn_wm": ablation_config("gcn_wm", **SMALL),
     "ltm_excluded": ablation_config("ltm_excluded", **SMALL),
     "dense_gatv2": variant_config("memonav", graph_impl="dense", **SMALL),
+    "goal_match": variant_config("memonav", goal_match=True, **SMALL),
 }
 
 
@@ -77,12 +87,13 @@ def _replay_pair(cfg, train: bool):
     start = _mid_episode_start(cfg, variables, key)
     records = _records(jax.random.fold_in(key, 3), STEPS, cfg.embed_dim, first_is_start=False)
     frames, goals = _embeddings(jax.random.fold_in(key, 4), STEPS, cfg.embed_dim)
+    goal_locs = _goal_locs(cfg, jax.random.fold_in(key, 9), records)
     weights = jax.random.normal(jax.random.fold_in(key, 5), (STEPS, ENVS, 4 + 3))
     k_replay = jax.random.fold_in(key, 6)
 
     def loss_and_out(fn, params):
         v = {**variables, "params": params}
-        out = fn(cfg, v, start, records, frames, goals, k_replay, train, True)
+        out = fn(cfg, v, start, records, frames, goals, k_replay, train, True, goal_locs)
         scalars = jnp.stack([out.value, out.have_been_logit, out.distance_logit], -1)
         loss = (out.logits * weights[..., :4]).sum() + (scalars * weights[..., 4:]).sum() + out.goal_attention.sum()
         return loss, out
@@ -102,6 +113,10 @@ def test_parallel_replay_equals_scan_replay(name):
                                    err_msg=field)
     if cfg.has_map:
         assert float(jnp.abs(out_s.goal_attention).sum()) > 0  # the attention compared is not all zeros
+    if cfg.goal_match:  # the similarity rows (s_node of goal fusion, s_cur of policy fusion) are trained
+        d = cfg.embed_dim
+        assert float(jnp.abs(grads_s["goal_fusion"]["dense0"]["kernel"][d]).max()) > 0
+        assert float(jnp.abs(grads_s["fusion"]["dense0"]["kernel"][3 * d]).max()) > 0
     flat_p, flat_s = jax.tree_util.tree_leaves_with_path(grads_p), jax.tree_util.tree_leaves(grads_s)
     assert len(flat_p) == len(flat_s)
     for (path, gp), gs in zip(flat_p, flat_s):
