@@ -54,6 +54,8 @@ def make_step_fn(actor):
     def step(params, obs, state, episode_start, goal_changed):
         agent_state = serialization.from_state_dict(template, state)
         loc = actor.localise(params["loc"], obs)
+        if actor.cfg.goal_match:
+            obs = {**obs, "goal_loc": actor.localise_goals(params["loc"], obs)}
         out, new_state = policy.agent_step(params["policy"], agent_state, obs, loc, episode_start, goal_changed,
                                            actor.cfg, jax.random.PRNGKey(0), train=False)
         return out.logits, out.value, serialization.to_state_dict(new_state)

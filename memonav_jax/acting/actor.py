@@ -3,7 +3,9 @@
 A segment stores, per step, only what replays it (DESIGN.md "PPO storage"): the pose and episode
 indices (the panorama is re-rendered from them), the frozen F_loc embedding (the memory is rebuilt
 from it), the flags and the PPO quantities — never a 100×512 memory per step.  The agent state at
-the segment start is kept once.
+the segment start is kept once.  With agent.goal_match the goal's F_loc embedding (obs["goal_loc"])
+is not stored either: rollouts read it from a pool table (`goal_loc_table`), replays encode each
+distinct goal of the segment once (F_loc is frozen, so both equal the per-step value).
 """
 
 from __future__ import annotations
@@ -94,6 +96,14 @@ class Actor:
         emb = self.loc_net.apply(loc_variables, obs["rgb"], obs["depth"])
         return jax.lax.stop_gradient(emb)
 
+    def localise_goals(self, loc_variables, obs) -> jnp.ndarray:
+        """(B, D) F_loc embeddings of the goal panoramas obs["goal_rgb"], obs["goal_depth"]."""
+        return self.localise(loc_variables, {"rgb": obs["goal_rgb"], "depth": obs["goal_depth"]})
+
+    def encode_loc(self, loc_variables):
+        """F_loc as a `goal_cache.Encode`: (rgb (N, H, W, 3), depth (N, H, W, 1)) -> (N, D)."""
+        return lambda rgb, depth: self.localise(loc_variables, {"rgb": rgb, "depth": depth.astype(jnp.float32)})
+
     def shard(self, tree):
         """Pins env-batched arrays to the mesh's `data` axis (identity without a mesh)."""
         return parallel.constrain_envs(tree, self.mesh)
@@ -133,17 +143,30 @@ class Actor:
         encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
         return goal_cache.pool_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth)
 
+    def goal_loc_table(self, loc_variables, env_params: EnvParams, steps: int, batch: int):
+        """Every pool goal's F_loc embedding (P, K, D) for `steps` × `batch` decisions, or None when
+        agent.goal_match is off or F_loc on each decision's goal is cheaper (P·K > steps·batch)."""
+        num_episodes, max_goals = env_params.goal_rgb.shape[:2]
+        if not self.cfg.goal_match or num_episodes * max_goals > steps * batch:
+            return None
+        return goal_cache.pool_goal_embeddings(self.encode_loc(loc_variables), env_params.goal_rgb,
+                                               env_params.goal_depth)
+
     def act(self, variables, loc_variables, carry: RolloutCarry, key, greedy: bool = False, forgetting=None,
-            goal_table=None, sample_keys=None):
+            goal_table=None, sample_keys=None, goal_loc_table=None):
         """One agent decision for the batch: returns (action, log_prob, value, loc, output, agent_state).
 
         goal_table: optional (P, K, D) pool goal embeddings (`goal_table`) used instead of F_vis on
         the goal panoramas.  sample_keys: optional (B,) keys, one per env, to sample each env's
-        action with its own key (so an env's actions do not depend on its batch position)."""
+        action with its own key (so an env's actions do not depend on its batch position).
+        goal_loc_table: optional (P, K, D) pool goal F_loc embeddings (`goal_loc_table`) for
+        agent.goal_match; without it F_loc embeds the goal panoramas of this step."""
         state = carry.env_state
         k_net, k_sample = jax.random.split(key)
         loc = self.localise(loc_variables, state.obs)
         obs = state.obs
+        if self.cfg.goal_match:
+            obs = {**obs, "goal_loc": self.step_goal_loc(loc_variables, state, goal_loc_table)}
         if goal_table is not None:
             obs = with_goal_embedding(obs, goal_table[state.episode.episode, state.episode.goal_index])
         out, agent_state = policy.agent_step(
@@ -158,19 +181,29 @@ class Actor:
         log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), action[:, None], axis=-1)[:, 0]
         return action, log_prob, out.value, loc, out, agent_state.replace(prev_action=action)
 
+    def step_goal_loc(self, loc_variables, state: NavState, goal_loc_table=None) -> jnp.ndarray:
+        """(B, D) F_loc embedding of each env's current goal, from the table when given."""
+        if goal_loc_table is None:
+            return self.localise_goals(loc_variables, state.obs)
+        return goal_loc_table[state.episode.episode, state.episode.goal_index]
+
     def policy_segment(self, variables, loc_variables, env_params, carry: RolloutCarry, key, length: int):
         """`length` policy steps. Returns (carry, records (T, B), stats, last_value (B,))."""
-        table = self.goal_table(variables, env_params, length + 1, carry.env_state.done.shape[0])
+        batch = carry.env_state.done.shape[0]
+        table = self.goal_table(variables, env_params, length + 1, batch)
+        loc_table = self.goal_loc_table(loc_variables, env_params, length + 1, batch)
 
         def body(c, k):
-            action, log_prob, value, loc, _, agent_state = self.act(variables, loc_variables, c, k, goal_table=table)
+            action, log_prob, value, loc, _, agent_state = self.act(variables, loc_variables, c, k, goal_table=table,
+                                                                    goal_loc_table=loc_table)
             next_state = self.env_step(env_params, c.env_state, action)
             rec = self.record(c.env_state, loc, action, log_prob, value, next_state)
             return RolloutCarry(next_state, agent_state), (rec, EpisodeStats.of(next_state))
 
         keys = jax.random.split(key, length + 1)
         carry, (records, stats) = jax.lax.scan(body, carry, keys[:-1])
-        _, _, last_value, _, _, _ = self.act(variables, loc_variables, carry, keys[-1], goal_table=table)
+        _, _, last_value, _, _, _ = self.act(variables, loc_variables, carry, keys[-1], goal_table=table,
+                                             goal_loc_table=loc_table)
         return carry, records, sum_stats(stats), last_value
 
     def expert_segment(self, loc_variables, env_params, env_state: NavState, length: int):
@@ -222,7 +255,7 @@ class Actor:
         return {**batch_stats, "visual_encoder": encoder_stats}
 
     def replay(self, variables, env_params, start: policy.AgentState, records: StepRecord, key,
-               train: bool = True, remat: bool = True):
+               train: bool = True, remat: bool = True, loc_variables=None):
         """Recomputes the agent's outputs along a stored segment (T, B) from its start state.
 
         F_vis runs outside the recurrence: over the observations re-rendered from the stored poses
@@ -231,14 +264,30 @@ class Actor:
         embeddings; previous actions come from the records. Returns PolicyOutput (T, B, ...).
         Where `replay.replay_mode(cfg, train)` is "parallel" the branch before the LSTM runs over
         all steps at once (`replay.parallel_replay`); else one `lax.scan` of the agent step.
+        loc_variables: F_loc's variables, needed with agent.goal_match (the goals' F_loc embeddings).
         """
         encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
-        goals = goal_cache.segment_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth, records.episode,
-                                                   records.goal_index, GOAL_SLOTS_PER_ENV * records.action.shape[1])
+        goals = self.segment_goals(encode, env_params, records)
+        goal_locs = self.segment_goal_locs(loc_variables, env_params, records)
         frames = self.over_segment(env_params, records, lambda obs: encode(obs["rgb"], obs["depth"]), remat=remat)
         if replay_lib.replay_mode(self.cfg, train) == "parallel":
-            return replay_lib.parallel_replay(self.cfg, variables, start, records, frames, goals, key, train, remat)
-        return replay_lib.scan_replay(self.cfg, variables, start, records, frames, goals, key, train, remat)
+            return replay_lib.parallel_replay(self.cfg, variables, start, records, frames, goals, key, train, remat,
+                                              goal_locs)
+        return replay_lib.scan_replay(self.cfg, variables, start, records, frames, goals, key, train, remat, goal_locs)
+
+    def segment_goals(self, encode, env_params, records: StepRecord) -> jnp.ndarray:
+        """(T, B, D) `encode` of each step's goal panorama, once per distinct goal of the segment."""
+        return goal_cache.segment_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth, records.episode,
+                                                  records.goal_index, GOAL_SLOTS_PER_ENV * records.action.shape[1])
+
+    def segment_goal_locs(self, loc_variables, env_params, records: StepRecord):
+        """(T, B, D) F_loc embeddings of each step's goal for agent.goal_match (no gradient), else None."""
+        if not self.cfg.goal_match:
+            return None
+        if loc_variables is None:
+            raise ValueError("agent.goal_match=true: Actor.replay needs loc_variables (F_loc's variables) to embed "
+                             "the segment's goals; pass loc_variables=state.loc_variables.")
+        return jax.lax.stop_gradient(self.segment_goals(self.encode_loc(loc_variables), env_params, records))
 
 
 def with_goal_embedding(obs: dict, goal_embedding: jnp.ndarray) -> dict:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -79,6 +80,34 @@ def test_replay_reproduces_the_rollout(setup):
     log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), records.action[..., None], -1)[..., 0]
     np.testing.assert_allclose(log_prob, records.log_prob, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(out.value, records.value, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.slow  # a second network and rollout to compile: minutes on CPU
+def test_goal_match_replay_reproduces_the_rollout(setup):
+    """With agent.goal_match the rollout reads the goals' F_loc from the pool table, the replay
+    encodes each distinct goal of the segment: both give the per-step F_loc of the goal."""
+    cfg, actor, params, variables, loc_variables = setup
+    agent_cfg = dataclasses.replace(cfg.agent, goal_match=True)
+    actor = Actor(actor.env, agent_cfg)
+    hw = (cfg.env.panorama.height, cfg.env.panorama.width)
+    variables = policy.init_params(agent_cfg, jax.random.PRNGKey(0), hw)
+    num_envs, length = 3, 8
+    table = actor.goal_loc_table(loc_variables, params, length + 1, num_envs)
+    assert table is not None  # the rollout uses the table
+    p, k = params.goal_rgb.shape[:2]
+    direct = actor.localise_goals(loc_variables, {"goal_rgb": params.goal_rgb.reshape(p * k, *hw, 3),
+                                                  "goal_depth": params.goal_depth.reshape(p * k, *hw, 1)})
+    np.testing.assert_allclose(table.reshape(p * k, -1), direct, rtol=1e-5, atol=1e-5)
+    carry = actor.initial_carry(params, jax.random.PRNGKey(4), num_envs)
+    segment = jax.jit(actor.policy_segment, static_argnums=(5,))
+    _, records, _, _ = segment(variables, loc_variables, params, carry, jax.random.PRNGKey(5), length)
+    out = actor.replay(variables, params, carry.agent_state, records, jax.random.PRNGKey(6), train=False,
+                       loc_variables=loc_variables)
+    log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), records.action[..., None], -1)[..., 0]
+    np.testing.assert_allclose(log_prob, records.log_prob, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(out.value, records.value, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="loc_variables"):
+        actor.replay(variables, params, carry.agent_state, records, jax.random.PRNGKey(6), train=False)
 
 
 def test_evaluation_results_do_not_depend_on_the_chunk_size(setup):
