@@ -59,7 +59,7 @@ def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig, env_params: 
             train: bool = True):
     """The BC objective of a clip (T, B): weighted CE + aux_coef · (have-been + distance)."""
     variables = {"params": params, "batch_stats": state.batch_stats}
-    out = actor.replay(variables, env_params, start, records, key, train=train)
+    out = actor.replay(variables, env_params, start, records, key, train=train, loc_variables=state.loc_variables)
     parts = imitation_parts(out, records.action, records, cfg.stop_weight)
     parts.update(stop_parts(actor, env_params, records, out.logits, jnp.argmax(out.logits, -1) == STOP))
     total = parts["action_ce"] + cfg.aux_coef * (parts["have_been"] + parts["distance"])

@@ -39,7 +39,8 @@ def dagger_loss(params, state: TrainState, actor: Actor, cfg: DAggerConfig, env_
                 segment: imitation.LabelledSegment, returns, key):
     """Weighted CE against the expert labels + aux + value_coef · ½ (V − return)² over (T, B)."""
     variables = {"params": params, "batch_stats": state.batch_stats}
-    out = actor.replay(variables, env_params, start, segment.records, key, train=True, remat=cfg.remat)
+    out = actor.replay(variables, env_params, start, segment.records, key, train=True, remat=cfg.remat,
+                       loc_variables=state.loc_variables)
     parts = bc.imitation_parts(out, segment.expert_action, segment.records, cfg.stop_weight)
     parts.update(bc.stop_parts(actor, env_params, segment.records, out.logits, segment.learner_action == STOP))
     parts["value"] = 0.5 * jnp.square(out.value - returns).mean()

@@ -33,7 +33,8 @@ def ppo_loss(params, state: TrainState, actor: Actor, cfg: PPOConfig, env_params
     expert_action: optional (T, b) expert labels, their CE weighted by `expert_weight` ();
     warmup: () bool, the value loss alone."""
     variables = {"params": params, "batch_stats": state.batch_stats}
-    out = actor.replay(variables, env_params, start, records, key, train=True, remat=cfg.remat)
+    out = actor.replay(variables, env_params, start, records, key, train=True, remat=cfg.remat,
+                       loc_variables=state.loc_variables)
     parts = losses.ppo_losses(out.logits, out.value, records.action, records.log_prob, records.value,
                               advantages, returns, cfg.clip, cfg.value_clip)
     parts.update(bc.stop_parts(actor, env_params, records, out.logits, records.action == STOP))
