@@ -1,6 +1,6 @@
 """Policy assembly: shapes of every variant and ablation, masking of padded / forgotten slots,
 jit + batch, scanned steps with episode resets, forgetting one step late, recurrent LTM reset,
-retrace guard, gradients, neighbour-list GATv2 vs dense, parameter counts at paper sizes."""
+retrace guard, gradients, neighbour-list GATv2 vs dense, parameter counts at paper sizes, goal_match inputs."""
 
 import functools
 
@@ -557,3 +557,12 @@ def test_goal_match_reads_only_the_cosines_to_the_goal():
     other_goal = jnp.asarray(random_units(8, (B, cfg.embed_dim)))
     assert float(jnp.abs(run(other_goal, loc).logits - base.logits).max()) > 1e-4
     assert float(jnp.abs(run(goal_loc, -loc).logits - base.logits).max()) > 1e-4  # s_cur reaches the policy
+
+
+@pytest.mark.parametrize("name", ["memonav", "vgm", "cnnlstm"])
+def test_the_paper_configs_leave_goal_match_off(name):
+    from memonav_jax.config import load_config
+
+    assert load_config(f"configs/{name}.yaml").agent.goal_match is False
+    if name != "cnnlstm":
+        assert load_config(f"configs/{name}.yaml", ["agent.goal_match=true"]).agent.goal_match is True
