@@ -8,7 +8,6 @@ latest checkpoint's metadata alone.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 import time
@@ -17,7 +16,6 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from memonav_jax import configlib, parallel, world
@@ -342,46 +340,40 @@ def run_bc(job: Job, variables, loc_variables):
 def run_dagger(job: Job, variables, loc_variables):
     """Stage 3: DAgger (the learner acts with noise, the expert labels). Returns the policy variables."""
     dcfg = job.cfg.dagger
-    actor = job.actor_for(dcfg.noise)
-    state = new_train_state(variables, loc_variables, dagger.dagger_optimizer(dcfg), jax.random.fold_in(job.key, 5))
-    params0 = job.stage_pool("dagger", 0)
-    new_carry = jax.jit(lambda p, r: actor.initial_carry(p, jax.random.fold_in(jax.random.fold_in(job.key, 50), r),
-                                                         dcfg.num_envs))
-    carry = new_carry(params0, 0)
-    start = 0
-    if job.resume_for("dagger"):
-        (state, carry), start = job.restore("dagger", (state, carry))
-    update = jax.jit(lambda p, s, c: dagger.dagger_update(actor, dcfg, p, s, c))
-
-    def step_fn(p, s, c):
-        s, c, m = update(p, s, c)
-        return s, m, c
-
-    return policy_loop(job, "dagger", dcfg.updates, start, state, step_fn, carry,
-                       ("dagger/action_ce", "dagger/success", "dagger/beta"), ready_pools={0: params0},
-                       new_carry=new_carry)
+    return run_rollout_stage(job, "dagger", dcfg, variables, loc_variables, dagger.dagger_optimizer(dcfg),
+                             dagger.dagger_update, key_ids=(5, 50),
+                             shown=("dagger/action_ce", "dagger/success", "dagger/beta"))
 
 
 def run_ppo(job: Job, variables, loc_variables):
     """Stage 4: PPO. Returns the policy variables."""
     pcfg = job.cfg.ppo
-    actor = job.actor_for(pcfg.noise)
-    state = new_train_state(variables, loc_variables, ppo.ppo_optimizer(pcfg), jax.random.fold_in(job.key, 3))
-    params0 = job.stage_pool("ppo", 0)
-    new_carry = jax.jit(lambda p, r: actor.initial_carry(p, jax.random.fold_in(jax.random.fold_in(job.key, 4), r),
-                                                         pcfg.num_envs))
+    return run_rollout_stage(job, "ppo", pcfg, variables, loc_variables, ppo.ppo_optimizer(pcfg), ppo.ppo_update,
+                             key_ids=(3, 4), shown=("train/success", "train/spl", "train/policy"))
+
+
+def run_rollout_stage(job: Job, stage: str, scfg, variables, loc_variables, optimizer, update_fn,
+                      key_ids: tuple[int, int], shown: tuple[str, ...]):
+    """A stage whose updates act in envs carried across updates (DAgger, PPO): its state, its carry
+    (restarted at each pool round), resume, then `policy_loop`.  key_ids: the fold-ins of the
+    stage's train-state key and of its carries' keys.  Returns the policy variables."""
+    actor = job.actor_for(scfg.noise)
+    state = new_train_state(variables, loc_variables, optimizer, jax.random.fold_in(job.key, key_ids[0]))
+    params0 = job.stage_pool(stage, 0)
+    new_carry = jax.jit(lambda p, r: actor.initial_carry(
+        p, jax.random.fold_in(jax.random.fold_in(job.key, key_ids[1]), r), scfg.num_envs))
     carry = new_carry(params0, 0)
     start = 0
-    if job.resume_for("ppo"):
-        (state, carry), start = job.restore("ppo", (state, carry))
-    update = jax.jit(lambda p, s, c: ppo.ppo_update(actor, pcfg, p, s, c))
+    if job.resume_for(stage):
+        (state, carry), start = job.restore(stage, (state, carry))
+    update = jax.jit(lambda p, s, c: update_fn(actor, scfg, p, s, c))
 
     def step_fn(p, s, c):
         s, c, m = update(p, s, c)
         return s, m, c
 
-    return policy_loop(job, "ppo", pcfg.updates, start, state, step_fn, carry,
-                       ("train/success", "train/spl", "train/policy"), ready_pools={0: params0}, new_carry=new_carry)
+    return policy_loop(job, stage, scfg.updates, start, state, step_fn, carry, shown, ready_pools={0: params0},
+                       new_carry=new_carry)
 
 
 def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState, step_fn, carry, shown,
