@@ -44,22 +44,26 @@ def read_metrics(path: Path) -> list[dict]:
 
 def env_steps(rows: list[dict], layout: dict[str, tuple[int, int]]) -> list[float]:
     """Env-steps done at each row.  layout: {stage: (first global step of the stage, env-steps per
-    update)} for "bc" and "ppo"; rows of other stages (and all rows when layout is empty) get their
-    global update step instead."""
+    update)} in stage order (0 env-steps per update for pretraining); rows before every stage, and
+    all rows when layout is empty, get 0 and their global update step respectively."""
     if not layout:
         return [float(r.get("step", 0)) for r in rows]
-    bc_start, bc_rate = layout.get("bc", (0, 0))
-    ppo_start, ppo_rate = layout.get("ppo", (0, 0))
-    bc_total = (ppo_start - bc_start) * bc_rate if "bc" in layout else 0
+    stages = list(layout.values())
+    done_before, total = [], 0
+    for k, (start, rate) in enumerate(stages):
+        done_before.append(total)
+        if k + 1 < len(stages):
+            total += (stages[k + 1][0] - start) * rate
     out = []
     for r in rows:
         step = r.get("step", 0)
-        if "ppo" in layout and step > ppo_start:
-            out.append(float(bc_total + (step - ppo_start) * ppo_rate))
-        elif "bc" in layout and step > bc_start:
-            out.append(float((step - bc_start) * bc_rate))
-        else:
+        current = [k for k, (start, _) in enumerate(stages) if step > start]
+        if not current:
             out.append(0.0)
+            continue
+        k = current[-1]
+        start, rate = stages[k]
+        out.append(float(done_before[k] + (step - start) * rate))
     return out
 
 
@@ -112,14 +116,13 @@ def stage_layout(config_path: Path | None) -> dict[str, tuple[int, int]]:
     from memonav_jax.train.job import stage_lengths
 
     cfg = load_config(str(config_path), [])
-    rate = {"bc": cfg.bc.num_envs * cfg.bc.clip_len, "ppo": cfg.ppo.num_envs * cfg.ppo.rollout_len}
+    rate = {"pretrain": 0, "bc": cfg.bc.num_envs * cfg.bc.clip_len,
+            "dagger": cfg.dagger.num_envs * cfg.dagger.rollout_len, "ppo": cfg.ppo.num_envs * cfg.ppo.rollout_len}
     layout, offset = {}, 0
     lengths = stage_lengths(cfg)
     for stage in cfg.run.stages:
-        length = lengths[stage]
-        if stage in rate:
-            layout[stage] = (offset, rate[stage])
-        offset += length
+        layout[stage] = (offset, rate[stage])
+        offset += lengths[stage]
     return layout
 
 

@@ -11,12 +11,13 @@ from tools import plot_curves
 
 
 def _write_run(tmp_path: Path) -> tuple[Path, Path]:
-    cfg = tiny_config("pretrain.steps=3", "bc.updates=4", "ppo.updates=2")
+    cfg = tiny_config("pretrain.steps=3", "bc.updates=4", "dagger.updates=2", "ppo.updates=2")
     config = tmp_path / "config.yaml"
     save_config(cfg, config)
     rows = [{"step": 3, "pretrain/loss": 1.0}] + [
         {"step": 3 + u, "bc/accuracy": 0.2 * u} for u in range(1, 5)] + [
-        {"step": 7 + u, "train/success": 0.1 * u} for u in range(1, 3)]
+        {"step": 7 + u, "dagger/action_ce": 0.1 * u} for u in range(1, 3)] + [
+        {"step": 9 + u, "train/success": 0.1 * u} for u in range(1, 3)]
     metrics = tmp_path / "metrics.jsonl"
     metrics.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
     return metrics, config
@@ -25,10 +26,15 @@ def _write_run(tmp_path: Path) -> tuple[Path, Path]:
 def test_env_steps_follow_the_stage_layout(tmp_path):
     metrics, config = _write_run(tmp_path)
     layout = plot_curves.stage_layout(config)
-    bc_rate, ppo_rate = 4 * 6, 4 * 5  # tiny: bc 4 envs × 6 steps, ppo 4 envs × 5 steps
-    assert layout == {"bc": (3, bc_rate), "ppo": (7, ppo_rate)}
+    cfg = tiny_config()
+    bc_rate = cfg.bc.num_envs * cfg.bc.clip_len
+    dagger_rate, ppo_rate = cfg.dagger.num_envs * cfg.dagger.rollout_len, cfg.ppo.num_envs * cfg.ppo.rollout_len
+    assert layout == {"pretrain": (0, 0), "bc": (3, bc_rate), "dagger": (7, dagger_rate), "ppo": (9, ppo_rate)}
     x = plot_curves.env_steps(plot_curves.read_metrics(metrics), layout)
-    assert x == [0, bc_rate, 2 * bc_rate, 3 * bc_rate, 4 * bc_rate, 4 * bc_rate + ppo_rate, 4 * bc_rate + 2 * ppo_rate]
+    after_bc = 4 * bc_rate
+    after_dagger = after_bc + 2 * dagger_rate
+    assert x == [0, bc_rate, 2 * bc_rate, 3 * bc_rate, after_bc, after_bc + dagger_rate, after_dagger,
+                 after_dagger + ppo_rate, after_dagger + 2 * ppo_rate]
 
 
 def test_cli_writes_a_png_and_names_missing_metrics(tmp_path, capsys):
