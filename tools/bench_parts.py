@@ -57,11 +57,12 @@ def bc_parts(actor, cfg, params, state, key):
     _, records, _ = jax.jit(lambda p, s, e: actor.expert_segment(s.loc_variables, p, e, bcfg.clip_len))(
         params, state, env_state)
     grad = jax.grad(bc.bc_loss, has_aux=True)
+    streams = jax.jit(lambda p, k: bc.initial_streams(actor, bcfg, p, k))(params, key)
     return {
         "bc/expert_segment": (lambda p, s, e: actor.expert_segment(s.loc_variables, p, e, bcfg.clip_len), (params, state, env_state)),
         "bc/replay_forward": (lambda p, s, r: actor.replay(s.variables, p, start, r, key, train=True), (params, state, records)),
         "bc/replay_grad": (lambda p, s, r: grad(s.params, s, actor, bcfg, p, start, r, key), (params, state, records)),
-        "bc/update": (lambda p, s: bc.bc_update(actor, bcfg, p, s), (params, state)),
+        "bc/update": (lambda p, s, c: bc.bc_update(actor, bcfg, p, s, c), (params, state, streams)),
     }, bcfg.num_envs * bcfg.clip_len
 
 
