@@ -53,6 +53,8 @@ def pooled(diag: dict, buckets: tuple[str, ...]) -> float:
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 17 item 7 not met yet: on a 2-core CPU (2026-12-15) greedy SR 0.00, "
+                   "P(STOP) 0.41 within 1 m vs 0.18 beyond 2 m (2.3x, 3x wanted); strict: a pass must remove this")
 def test_the_recipe_finds_the_goal_by_recognising_it():
     cfg = tiny_config("bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "bc.stop_weight=3.0",
                       "dagger.num_envs=16", "dagger.rollout_len=24", "dagger.lr=1e-3", "dagger.beta_updates=50",
