@@ -43,6 +43,8 @@ def parse_args(argv):
     p.add_argument("--num-envs", type=int, help="global env count (default: <stage>.num_envs × devices)")
     p.add_argument("--updates", type=int, default=3, help="timed updates")
     p.add_argument("--scenes", type=int, default=16, help="training scenes in the bank")
+    p.add_argument("--no-flops", action="store_true",
+                   help="skip the per-piece FLOP count (it compiles each piece; the rate is measured either way)")
     p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. agent.compute_dtype=bfloat16")
     args = parse_with_overrides(p, argv)
     for name in ("updates", "scenes"):
@@ -75,6 +77,14 @@ def bc_gflop_per_env_step(gflop: dict[str, float]) -> float:
     expert = gflop["render"] + gflop["f_loc"]
     replay = 2 * gflop["render"] + gflop["f_vis_grad"] + gflop["f_vis_forward"] + gflop["agent_grad"] + gflop["agent_forward"]
     return expert + replay
+
+
+def model_gflop_per_env_step(stage: str, actor, cfg, params, state, key) -> float:
+    """Model GFLOP of one env-step of `stage`, from the pieces compiled alone."""
+    gflop = piece_gflop(actor, cfg, params, state.variables, state.loc_variables, key)
+    total = (bc_gflop_per_env_step(gflop) if stage == "bc"
+             else bench_pieces.ppo_gflop_per_env_step(gflop, cfg.ppo.epochs, cfg.ppo.remat))
+    return total
 
 
 def peak_bytes() -> int | None:
@@ -161,15 +171,16 @@ def main(argv=None) -> int:
     first_update_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     for i in range(args.updates):
-        state, carry, metrics = compiled(params, state, carry)
+        state, carry, _ = compiled(params, state, carry)
         jax.block_until_ready(state.params)
         progress(f"timed update {i + 1}/{args.updates}: {(time.perf_counter() - t0) / (i + 1):.2f} s/update", begin)
     seconds = (time.perf_counter() - t0) / args.updates
     memory = peak_bytes()
-    gflop = piece_gflop(actor, cfg, params, state.variables, state.loc_variables, key)
-    model_gflop = (bc_gflop_per_env_step(gflop) if args.stage == "bc"
-                   else bench_pieces.ppo_gflop_per_env_step(gflop, cfg.ppo.epochs, cfg.ppo.remat))
-    progress(f"model FLOPs: {model_gflop:.2f} GFLOP per env-step", begin)
+    progress(f"{steps / seconds:,.0f} env-steps/s; first update {first_update_s:.1f} s (compile {compile_s:.1f} s)",
+             begin)
+    model_gflop = None if args.no_flops else model_gflop_per_env_step(args.stage, actor, cfg, params, state, key)
+    if model_gflop:
+        progress(f"model FLOPs: {model_gflop:.2f} GFLOP per env-step", begin)
     peak = peak_for(jax.devices()[0])
     stage_cfg = getattr(cfg, args.stage)
     record = {
@@ -180,8 +191,8 @@ def main(argv=None) -> int:
         "seconds_per_update": seconds, "env_steps_per_s": steps / seconds, "compile_s": compile_s,
         "first_update_s": first_update_s, "peak_bytes": memory,
         "xla_cost_tflop_per_update": flops / 1e12, "model_gflop_per_env_step": model_gflop,
-        "model_tflop_per_s": model_gflop * steps / seconds / 1e3,
-        "bf16_peak_share": (model_gflop * 1e9 * steps / seconds / (peak * mesh.size)) if peak else None,
+        "model_tflop_per_s": model_gflop * steps / seconds / 1e3 if model_gflop else None,
+        "bf16_peak_share": (model_gflop * 1e9 * steps / seconds / (peak * mesh.size)) if peak and model_gflop else None,
     }
     print(json.dumps(record))
     return 0
