@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from memonav_jax.env import episodes, geodesic
-from memonav_jax.env.episodes import sampling
-from memonav_jax.env.episodes import EpisodeConfig, EpisodeError
+from memonav_jax.env.episodes import EpisodeConfig, EpisodeError, sampling
 from memonav_jax.env.scenes.occupancy import cell_of
 from memonav_jax.env.scenes.scene import FIRST_OBJECT_SLOT, stack_scenes
 from memonav_jax.env.scenes.simple import box_room
@@ -182,6 +181,29 @@ def test_load_rejects_bad_files(tmp_path, dataset, lookup):
     bad = edited(dataset, 2, goals=[[1.0, 2.0]])
     with pytest.raises(EpisodeError, match=dataset["episodes"][2]["episode_id"]):
         episodes.load_dataset(write(tmp_path, bad), lookup)
+
+
+def test_mixed_kind_dataset_round_trips_and_refuses_other_goal_counts(tmp_path, scenes, lookup):
+    """An "imitation" file holds 1- to 4-goal episodes; load_dataset accepts exactly those counts."""
+    mixed = episodes.make_dataset(scenes, "imitation", 12, seed=5, split="train")
+    counts = [len(r["goals"]) for r in mixed["episodes"]]
+    assert set(counts) <= {1, 2, 3, 4} and len(set(counts)) >= 2, counts  # a real mix, not one kind
+    path = tmp_path / "train_imitation.json"
+    episodes.save_dataset(mixed, str(path))
+    loaded = episodes.load_dataset(str(path), lookup)
+    assert len(loaded) == 12
+    assert [e.num_goals for e in loaded] == counts
+    assert [episodes.episode_to_json(e) for e in loaded] == mixed["episodes"]
+    record = next(r for r in mixed["episodes"] if len(r["goals"]) == 4)
+    index = mixed["episodes"].index(record)
+    five_goals = edited(mixed, index, goals=record["goals"] + record["goals"][-1:],
+                        geodesic=record["geodesic"] + [0.0])
+    with pytest.raises(EpisodeError, match=rf"{record['episode_id']}: 5 goals, but kind imitation has 1, 2, 3 or 4 "
+                                           r"\(a mix of 1goal_random, 2goal, 3goal, 4goal\)"):
+        episodes.load_dataset(write(tmp_path, five_goals), lookup)
+    no_goals = edited(mixed, index, goals=[], geodesic=[])
+    with pytest.raises(EpisodeError, match=f"{record['episode_id']}: .*goals a non-empty list"):
+        episodes.load_dataset(write(tmp_path, no_goals), lookup)
 
 
 def test_load_rejects_unknown_scenes(tmp_path, dataset, lookup):

@@ -14,6 +14,7 @@ from memonav_jax.env.episodes.episode import (
     FORMAT,
     GEODESIC_TOLERANCE,
     KINDS,
+    MIXED_KINDS,
     VERSION,
     Episode,
     EpisodeConfig,
@@ -199,6 +200,13 @@ def _check_geodesics(episodes: list[Episode], scene: Scene, tolerance: float) ->
         offset += e.num_goals
 
 
+def allowed_goal_counts(kind: str) -> tuple[int, ...]:
+    """Sorted goal counts an episode of a `kind` dataset may have: the kind's own count, or for a mixed
+    kind (MIXED_KINDS) the counts of its component kinds (e.g. "imitation": (1, 2, 3, 4))."""
+    components = MIXED_KINDS.get(kind, (kind,))
+    return tuple(sorted({num_goals_of(k) for k in components}))
+
+
 def scene_source_of(path: str, data: dict | None = None) -> dict:
     """The "scenes" record of a dataset file (`scenes.source`); EpisodeError if it has none."""
     data = _read_header(path) if data is None else data
@@ -233,17 +241,23 @@ def load_dataset(path: str, scenes_lookup: Callable[[int], Scene | None] | Mappi
 
     scenes_lookup: scene id → `Scene` (a callable that returns None or raises for unknown ids,
     or a mapping); None rebuilds the scenes from the file's "scenes" record.  Raises EpisodeError for bad JSON, a wrong format, version or kind, a
-    malformed record (or a goal count other than the kind's), an unknown scene, a start or goal outside the free cells, an unreachable goal, or a
+    malformed record (or a goal count other than the kind's; for a mixed kind, other than its component kinds'), an unknown scene, a start or goal outside the free cells, an unreachable goal, or a
     recorded leg geodesic more than 0.3 m from the recomputed one (skipped if not check_geodesic).
     """
     data = _read_header(path)
     if scenes_lookup is None:
         scenes_lookup = dataset_scene_lookup(path, data)
     episodes = [episode_from_json(r) for r in data["episodes"]]
-    expected_goals = num_goals_of(data["kind"])
+    allowed_goals = allowed_goal_counts(data["kind"])
     for e in episodes:
-        if e.num_goals != expected_goals:
-            raise EpisodeError(f"episode {e.episode_id}: {e.num_goals} goals, but kind {data['kind']} has {expected_goals}")
+        if e.num_goals not in allowed_goals:
+            kind = data["kind"]
+            if kind in MIXED_KINDS:
+                has = (f"{', '.join(map(str, allowed_goals[:-1]))} or {allowed_goals[-1]} "
+                       f"(a mix of {', '.join(MIXED_KINDS[kind])})")
+            else:
+                has = str(allowed_goals[0])
+            raise EpisodeError(f"episode {e.episode_id}: {e.num_goals} goals, but kind {kind} has {has}")
     ids = [e.episode_id for e in episodes]
     if len(set(ids)) != len(ids):
         duplicate = next(i for i in ids if ids.count(i) > 1)
