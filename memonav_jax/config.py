@@ -155,7 +155,8 @@ class PPOConfig:
     noise: actuation noise on while acting.  value_warmup_updates: the first updates train the
     critic head alone.  value_clip: the value loss's clip range in the returns' units (0 = none).
     expert_coef: weight of a CE term against the in-env expert's labels, decayed linearly to 0
-    over expert_decay_updates (0 = constant).
+    over expert_decay_updates (0 = constant).  goal_yaw_augment: roll every goal panorama's columns
+    by a fresh random shift per pool round, as DAgger does (a free 360° rotation).
     """
 
     updates: int = 1000
@@ -178,6 +179,7 @@ class PPOConfig:
     value_clip: float = 1.0
     expert_coef: float = 0.0
     expert_decay_updates: int = 0
+    goal_yaw_augment: bool = True
 
     def __post_init__(self):
         for name in ("value_warmup_updates", "value_clip", "expert_coef", "expert_decay_updates"):

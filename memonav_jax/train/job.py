@@ -218,11 +218,12 @@ class Job:
 
     def stage_pool(self, stage: str, round_index: int):
         """The training pool of `stage` in round `round_index`: `pool.imitation_kind` episodes for
-        the imitation stages, `pool.kind` for PPO; DAgger's goal panoramas at a random yaw per round."""
+        the imitation stages, `pool.kind` for PPO; DAgger's and PPO's goal panoramas at a random yaw
+        per round (`dagger.goal_yaw_augment`, `ppo.goal_yaw_augment`; BC rolls its own per update)."""
         kind = self.cfg.pool.kind if stage == "ppo" else self.cfg.pool.imitation_kind
         purpose = POOL_PURPOSE[stage]
         params = self.params_for(round_index, purpose, self.train_bank, kind, self.cfg.pool.size)
-        if stage == "dagger" and self.cfg.dagger.goal_yaw_augment:
+        if stage in ("dagger", "ppo") and getattr(self.cfg, stage).goal_yaw_augment:
             key = jax.random.PRNGKey(world.pool_seed(self.cfg.run.seed, round_index, purpose + 100))
             params = jax.jit(imitation.augment_goal_yaw)(params, key)
         return params

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import jax
+import numpy as np
 import pytest
 
 from memonav_jax.checkpoint import Checkpointer, CheckpointError
@@ -182,3 +183,30 @@ def test_pool_rounds_prefetch_the_next_round_and_return_each_round_as_built():
     finally:
         pools.close()
     assert built == [1, 2]  # each missing round once, none past the last
+
+
+@pytest.mark.parametrize("augment", [True, False])
+def test_ppo_pool_goal_panoramas_are_column_rolled_per_goal_when_asked(tmp_path, augment):
+    """`ppo.goal_yaw_augment` rolls each (episode, goal) panorama of the PPO pool by its own column shift."""
+    job = job_lib.Job(tiny_config("run.stages=[ppo]", f"ppo.goal_yaw_augment={str(augment).lower()}"), tmp_path,
+                      tensorboard=False, quiet=True)
+    cfg = job.cfg
+    plain = job.params_for(0, job_lib.POOL_PURPOSE["ppo"], job.train_bank, cfg.pool.kind, cfg.pool.size)
+    pool = job.stage_pool("ppo", 0)
+    base_rgb, base_depth = np.asarray(plain.goal_rgb), np.asarray(plain.goal_depth)
+    rgb, depth = np.asarray(pool.goal_rgb), np.asarray(pool.goal_depth)
+    np.testing.assert_array_equal(np.asarray(pool.pool.goals), np.asarray(plain.pool.goals))  # the same episodes
+    if not augment:
+        np.testing.assert_array_equal(rgb, base_rgb)
+        np.testing.assert_array_equal(depth, base_depth)
+        return
+    num_episodes, max_goals, _, width = base_rgb.shape[:4]
+    shifts = np.zeros((num_episodes, max_goals), int)
+    for p in range(num_episodes):
+        for k in range(max_goals):
+            matching = [s for s in range(width) if np.array_equal(np.roll(base_rgb[p, k], s, axis=1), rgb[p, k])
+                        and np.array_equal(np.roll(base_depth[p, k], s, axis=1), depth[p, k])]
+            assert matching, f"episode {p} goal {k}: the goal panorama is not a column roll of the plain one"
+            shifts[p, k] = matching[0]
+    assert not np.array_equal(rgb, base_rgb)
+    assert len(np.unique(shifts)) > 1  # each goal its own shift, not one roll for the pool
