@@ -3,7 +3,8 @@
 Writes four artefacts:
   policy_step.stablehlo  serialized `jax.export` of
       step(params, obs, state, episode_start, goal_changed) -> (logits, value, new_state)
-      with a symbolic batch size `b` (F_loc, memory update, network and forgetting inside);
+      with a symbolic batch size `b` (F_loc, memory update, network and forgetting inside; with
+      agent.goal_match, F_loc of the goal panoramas too, so the inputs are the same);
   params.npz             every parameter array, keyed by its '/'-joined pytree path;
   initial_state.npz      the one-env recurrent state at an episode start;
   manifest.json          format version, config, the input spec (name, dtype, shape with "b" for

@@ -13,16 +13,15 @@ from memonav_jax import configlib, exported, world
 from memonav_jax.acting.actor import Actor
 from memonav_jax.agent import policy
 from memonav_jax.checkpoint import Checkpointer
-from memonav_jax.export import export_policy
 from memonav_jax.export import main as export_main
 from memonav_jax.train import job as job_lib
 from tests.helpers import tiny_config
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A tiny untrained policy saved as a run directory, and its export."""
-    cfg = tiny_config()
+def export_untrained(tmp_path_factory, *overrides: str):
+    """A tiny untrained policy (tiny_config + overrides) saved as a run directory, and its export
+    through the CLI: (cfg, actor, variables, loc_variables, export_dir)."""
+    cfg = tiny_config(*overrides)
     actor = Actor(world.make_env(cfg), cfg.agent)
     variables = job_lib.fresh_policy(cfg, jax.random.PRNGKey(0))
     loc = job_lib.fresh_loc(actor, cfg, jax.random.PRNGKey(1))
@@ -33,6 +32,12 @@ def trained(tmp_path_factory):
     out = tmp_path_factory.mktemp("export")
     assert export_main(["--checkpoint", str(run_dir), "--out", str(out)]) == 0
     return cfg, actor, variables, loc, out
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny untrained policy saved as a run directory, and its export."""
+    return export_untrained(tmp_path_factory)
 
 
 def observations(cfg, batch, seed):
@@ -61,6 +66,43 @@ def test_exported_step_equals_the_live_model(trained, batch):
         np.testing.assert_allclose(value, out_live.value, atol=1e-5, rtol=1e-5)
         action = jnp.argmax(out_live.logits, -1).astype(jnp.int32)
         state_live = state_live.replace(prev_action=action)
+        state_exp = dict(state_exp, prev_action=action)
+
+
+@pytest.mark.slow
+def test_exported_goal_match_step_embeds_the_goal_itself_and_equals_the_live_model(tmp_path_factory):
+    """With agent.goal_match the exported step computes the goal's F_loc embedding (obs["goal_loc"]
+    of the live model) from the goal panoramas, so it takes the same inputs as any export."""
+    cfg, actor, variables, loc, out = export_untrained(tmp_path_factory, "agent.goal_match=true")
+    assert cfg.agent.goal_match
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["config"]["agent"]["goal_match"] is True
+    h, w = cfg.env.panorama.height, cfg.env.panorama.width
+    inputs = {item["name"]: (item["dtype"], item["shape"]) for item in manifest["inputs"]
+              if not item["name"].startswith("state/")}
+    assert inputs == {  # no obs/goal_loc: goal_rgb and goal_depth feed the goal match too
+        "obs/rgb": ("uint8", ["b", h, w, 3]), "obs/depth": ("float32", ["b", h, w, 1]),
+        "obs/goal_rgb": ("uint8", ["b", h, w, 3]), "obs/goal_depth": ("float32", ["b", h, w, 1]),
+        "episode_start": ("bool", ["b"]), "goal_changed": ("bool", ["b"])}
+    loaded = exported.load(out)
+    batch = 3
+    state_live, state_exp = policy.initial_agent_state(cfg.agent, batch), loaded.initial_state(batch)
+    for t in range(3):
+        obs = observations(cfg, batch, 10 + t)
+        start, changed = jnp.full((batch,), t == 0), jnp.full((batch,), t == 2)
+        live_obs = {**obs, "goal_loc": actor.localise_goals(loc, obs)}
+        out_live, next_live = policy.agent_step(variables, state_live, live_obs, actor.localise(loc, obs), start,
+                                                changed, cfg.agent, jax.random.PRNGKey(0))
+        logits, value, state_exp = loaded.step(obs, state_exp, start, changed)
+        np.testing.assert_allclose(logits, out_live.logits, atol=1e-7, rtol=1e-4)  # untrained logits are ~1e-3
+        np.testing.assert_allclose(value, out_live.value, atol=1e-7, rtol=1e-4)
+        if t == 1:  # the goal match is live: another goal embedding changes the outputs
+            other_goal = {**live_obs, "goal_loc": jnp.roll(live_obs["goal_loc"], 1, axis=0)}
+            out_other, _ = policy.agent_step(variables, state_live, other_goal, actor.localise(loc, obs), start,
+                                             changed, cfg.agent, jax.random.PRNGKey(0))
+            assert not np.allclose(out_other.logits, out_live.logits, atol=1e-7, rtol=1e-4)
+        action = jnp.argmax(out_live.logits, -1).astype(jnp.int32)
+        state_live = next_live.replace(prev_action=action)
         state_exp = dict(state_exp, prev_action=action)
 
 
