@@ -32,7 +32,6 @@ from memonav_jax.cli import entry_point, refusing
 from memonav_jax.exported import ARTEFACTS, BATCH, FORMAT, FORMAT_VERSION, OBS_KEYS, describe_inputs
 
 
-
 def obs_specs(batch, height: int, width: int) -> dict:
     """ShapeDtypeStructs of one observation batch (leading dim `batch`, may be symbolic)."""
     return {
