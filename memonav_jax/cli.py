@@ -19,6 +19,8 @@ import sys
 from collections.abc import Callable, Iterator
 from typing import NoReturn
 
+from memonav_jax.xla_log import quiet_compile_alarms
+
 USAGE_STATUS = 2
 OVERRIDE_PATTERN = re.compile(r"^[A-Za-z_]\w*(?:\.\w+)*=")
 
@@ -48,10 +50,15 @@ def refusing(*errors: type[BaseException], status: int = USAGE_STATUS) -> Iterat
 
 
 def entry_point(main: Callable[..., int]) -> Callable[..., int]:
-    """Decorates ``main(argv=None) -> int``: an `error_exit` inside returns its status."""
+    """Decorates ``main(argv=None) -> int``: an `error_exit` inside returns its status.
+
+    Before ``main`` runs, XLA's slow-compile alarms are turned into one warning line each
+    (`memonav_jax.xla_log.quiet_compile_alarms`; ``MEMONAV_XLA_ALARMS=1`` keeps XLA's raw log).
+    """
 
     @functools.wraps(main)
     def wrapped(*args, **kwargs) -> int:
+        quiet_compile_alarms()
         try:
             return main(*args, **kwargs)
         except ErrorExit as exc:
