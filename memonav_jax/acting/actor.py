@@ -72,7 +72,7 @@ class EpisodeStats:
     steps: jnp.ndarray
 
     @staticmethod
-    def of(state: NavState) -> "EpisodeStats":
+    def of(state: NavState) -> EpisodeStats:
         done = state.done.astype(jnp.float32)
         info = state.info
         return EpisodeStats(

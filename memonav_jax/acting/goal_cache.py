@@ -5,9 +5,10 @@ A goal panorama stays the same for many steps, so F_vis need not see it at every
 * `pool_goal_embeddings`: during a rollout the parameters are fixed, so a table of every pool
   goal's embedding (P, K, D), computed once per update, gives exactly the per-step e_goal.
 * `segment_goal_embeddings`: in the gradient replay of a segment (T, B), the distinct goals of the
-  segment are encoded once (with gradients) and gathered per step; when a segment holds more
-  distinct goals than `capacity`, a `lax.cond` falls back to encoding every step's goal
-  (time-chunked and rematerialised), so the result is exact either way.
+  segment are encoded once (with gradients) and gathered per step.  They are encoded in chunks of
+  `capacity` panoramas; a chunk past the segment's distinct goals is skipped at run time, so a
+  segment with more distinct goals than `capacity` costs more chunks but stays exact, and F_vis
+  is compiled once (one chunk body), not once per case.
 
 `encode(rgb (N, H, W, 3) uint8, depth (N, H, W, 1)) -> (N, D)` is F_vis with bound variables,
 e.g. `functools.partial(policy.encode_panoramas, variables, cfg)`.
@@ -15,7 +16,7 @@ e.g. `functools.partial(policy.encode_panoramas, variables, cfg)`.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -43,22 +44,28 @@ def segment_goal_embeddings(encode: Encode, goal_rgb: jnp.ndarray, goal_depth: j
     """e_goal (T, B, D) of each step of a segment whose steps chase goal `goal_index` (T, B) of
     pool episode `episode` (T, B); differentiable in `encode`'s variables.
 
-    At most `capacity` distinct goals are encoded in one batch; beyond that, every step's goal is.
+    The distinct goals are encoded `capacity` at a time (rematerialised); chunks beyond their count
+    are skipped at run time.
     """
     max_goals = goal_rgb.shape[1]
     rgb, depth = _flat(goal_rgb), _flat(goal_depth)
     ids = (episode * max_goals + goal_index).astype(jnp.int32)
     flat = ids.reshape(-1)
     capacity = min(capacity, flat.shape[0])
+    chunks = -(-flat.shape[0] // capacity)
+    unique, inverse = jnp.unique(flat, size=chunks * capacity, fill_value=flat[0], return_inverse=True)
+    count = count_distinct(flat)
+    dim = jax.eval_shape(encode, rgb[:capacity], depth[:capacity]).shape[-1]
 
-    def distinct(_):
-        unique, inverse = jnp.unique(flat, size=capacity, fill_value=flat[0], return_inverse=True)
-        return encode(rgb[unique], depth[unique])[inverse.reshape(-1)].reshape(*ids.shape, -1)
+    def chunk(start):
+        rows = jax.lax.dynamic_slice_in_dim(unique, start, capacity)
+        skipped = lambda _: jnp.zeros((capacity, dim), jnp.float32)
+        encoded = lambda _: encode(rgb[rows], depth[rows]).astype(jnp.float32)
+        return jax.lax.cond(start < count, encoded, skipped, None)
 
-    def every_step(_):
-        return jax.lax.map(jax.checkpoint(lambda row: encode(rgb[row], depth[row])), ids)
-
-    return jax.lax.cond(count_distinct(flat) <= capacity, distinct, every_step, None)
+    starts = jnp.arange(chunks, dtype=jnp.int32) * capacity
+    embeddings = jax.lax.map(jax.checkpoint(chunk), starts).reshape(chunks * capacity, dim)
+    return embeddings[inverse.reshape(-1)].reshape(*ids.shape, dim)
 
 
 def count_distinct(values: jnp.ndarray) -> jnp.ndarray:

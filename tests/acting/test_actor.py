@@ -46,7 +46,7 @@ def test_pool_table_equals_direct_encoding(setup):
     np.testing.assert_allclose(table.reshape(p * k, -1), direct, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("capacity", [3, 64], ids=["every_step_fallback", "distinct"])
+@pytest.mark.parametrize("capacity", [3, 64], ids=["several_chunks", "one_chunk"])
 def test_segment_embeddings_and_gradients_equal_per_step(setup, capacity):
     cfg, _, params, variables, _ = setup
     episode = jnp.array([[0, 1, 2], [0, 1, 2], [4, 1, 2], [4, 5, 2]], jnp.int32)  # (T=4, B=3)
