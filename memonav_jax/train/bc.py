@@ -24,11 +24,11 @@ from memonav_jax.env import metrics as env_metrics
 from memonav_jax.env.geodesic import STOP
 from memonav_jax.env.navenv import EnvParams, NavState
 from memonav_jax.train import losses
-from memonav_jax.train.state import TrainState, apply_gradients
+from memonav_jax.train.state import TrainState, apply_gradients, clipped_adam
 
 
 def bc_optimizer(cfg: BCConfig) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+    return clipped_adam(cfg.max_grad_norm, cfg.lr)
 
 
 def imitation_parts(out, labels, records, stop_weight: float) -> dict:

@@ -22,11 +22,11 @@ from memonav_jax.env.geodesic import STOP
 from memonav_jax.env.navenv import EnvParams
 from memonav_jax.train import bc, losses
 from memonav_jax.train.ppo import episode_metrics
-from memonav_jax.train.state import TrainState, apply_gradients
+from memonav_jax.train.state import TrainState, apply_gradients, clipped_adam
 
 
 def dagger_optimizer(cfg: DAggerConfig) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+    return clipped_adam(cfg.max_grad_norm, cfg.lr)
 
 
 def beta_at(cfg: DAggerConfig, update) -> jnp.ndarray:

@@ -19,11 +19,11 @@ from memonav_jax.config import PPOConfig
 from memonav_jax.env.geodesic import STOP
 from memonav_jax.env.navenv import EnvParams
 from memonav_jax.train import bc, losses
-from memonav_jax.train.state import TrainState, apply_gradients
+from memonav_jax.train.state import TrainState, apply_gradients, clipped_adam
 
 
 def ppo_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr, eps=cfg.adam_eps))
+    return clipped_adam(cfg.max_grad_norm, cfg.lr, cfg.adam_eps)
 
 
 def ppo_loss(params, state: TrainState, actor: Actor, cfg: PPOConfig, env_params: EnvParams,

@@ -38,6 +38,12 @@ def new_train_state(variables: dict, loc_variables: dict, optimizer: optax.Gradi
     )
 
 
+def clipped_adam(max_grad_norm: float, lr: float, eps: float = 1e-8) -> optax.GradientTransformation:
+    """Adam after global-norm clipping, over the parameters raveled into one vector: the update
+    compiles to a few large kernels instead of a dozen per parameter array (hundreds of arrays)."""
+    return optax.flatten(optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr, eps=eps)))
+
+
 def apply_gradients(state: TrainState, grads, optimizer: optax.GradientTransformation) -> TrainState:
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     return state.replace(params=optax.apply_updates(state.params, updates), opt_state=opt_state)
