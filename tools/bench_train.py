@@ -7,7 +7,9 @@
 --replay auto takes the replay the config implies (`acting.replay.replay_mode`), scan forces the
 step-by-step replay, parallel refuses a config where the parallel replay is not exact.  The global
 env count is `<stage>.num_envs × devices` unless --num-envs is given (so per-device work stays fixed
-as devices are added).  `first_update_s` is the first update's wall time, compilation included;
+as devices are added).  `first_update_s` is the first update's wall time, compilation included (`compile_s`, of which
+`lower_s` traces and lowers the update to `stablehlo_lines` lines of StableHLO, a measure of the
+program XLA compiles);
 the update is then timed over --updates calls.  `peak_bytes` is the device's peak memory in use
 (None where the backend keeps no statistics, e.g. CPU).
 
@@ -160,9 +162,13 @@ def main(argv=None) -> int:
     progress(f"{args.stage}: scenes, pool and state ready ({steps} env-steps per update, {mode} replay); "
              "compiling the update", begin)
     t0 = time.perf_counter()
-    compiled = jax.jit(update).lower(params, state, carry).compile()
+    lowered = jax.jit(update).lower(params, state, carry)
+    lower_s = time.perf_counter() - t0
+    stablehlo_lines = lowered.as_text().count("\n")
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
-    progress(f"compiled in {compile_s:.1f} s; first update", begin)
+    progress(f"traced and lowered in {lower_s:.1f} s ({stablehlo_lines:,} StableHLO lines); "
+             f"compiled in {compile_s:.1f} s; first update", begin)
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float(cost.get("flops", 0.0)) if cost else 0.0
@@ -189,6 +195,7 @@ def main(argv=None) -> int:
         "height": cfg.env.panorama.height, "width": cfg.env.panorama.width, "capacity": cfg.agent.capacity,
         "variant": cfg.agent.variant, "compute_dtype": cfg.agent.compute_dtype,
         "seconds_per_update": seconds, "env_steps_per_s": steps / seconds, "compile_s": compile_s,
+        "lower_s": lower_s, "stablehlo_lines": stablehlo_lines,
         "first_update_s": first_update_s, "peak_bytes": memory,
         "xla_cost_tflop_per_update": flops / 1e12, "model_gflop_per_env_step": model_gflop,
         "model_tflop_per_s": model_gflop * steps / seconds / 1e3 if model_gflop else None,

@@ -27,7 +27,8 @@ def test_bench_train_reports_one_timed_ppo_run_and_its_progress(capsys):
     assert record["env_steps_per_update"] == 4 * 5  # TINY: ppo.num_envs=4, ppo.rollout_len=5
     assert record["env_steps_per_s"] > 0 and record["seconds_per_update"] > 0
     assert "compiled in" in err and "timed update 1/1" in err and "parallel replay" in err
-    assert record["first_update_s"] >= record["compile_s"] > 0  # the first update includes its compilation
+    assert record["first_update_s"] >= record["compile_s"] > record["lower_s"] > 0  # compile includes lowering
+    assert record["stablehlo_lines"] > 1000 and "StableHLO lines" in err
     assert record["peak_bytes"] is None  # the CPU backend keeps no memory statistics
     # the cost analysis of the whole update sees each loop body once; the piece model sees every step
     steps_per_update = record["env_steps_per_update"]
