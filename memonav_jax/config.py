@@ -116,6 +116,7 @@ class DAggerConfig:
     wrong_stop: a learner STOP the expert would not make executes the expert's action ("expert")
     or ends the episode ("end").  noise: actuation noise on while acting, as at evaluation.
     value_coef, gamma, gae_lambda: the critic is fitted to these rollouts' GAE returns.
+    goal_yaw_augment: each pool round's goal panoramas rolled by a random column shift per goal.
     """
 
     updates: int = 500
