@@ -19,21 +19,53 @@ from memonav_jax.train.state import new_train_state
 from tests.helpers import tiny_config
 
 BC_UPDATES, DAGGER_UPDATES = 600, 100
+TRAIN_EPISODES = 64
 EVAL_STEPS = 40
 
 
-def train(cfg, actor, params, state):
+def recipe_config(*overrides: str):
+    """The trivial-room recipe: tiny nets, 4 m room, random-phase BC (STOP 3×), then DAgger."""
+    return tiny_config("bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "bc.stop_weight=3.0",
+                       "dagger.num_envs=16", "dagger.rollout_len=24", "dagger.lr=1e-3", "dagger.beta_updates=50",
+                       "dagger.noise=false", f"env.max_steps={EVAL_STEPS}", "agent.dropout=0.0", *overrides)
+
+
+def recipe_setup(cfg, train_episodes: int = TRAIN_EPISODES):
+    """(actor, training pool, 32-episode eval pool, BC train state, F_loc variables) of `cfg`."""
+    env = world.make_env(cfg)
+    actor = Actor(env, cfg.agent)
+    bank = world.scene_bank(cfg, "train")
+    train_params = world.episode_params(env, bank, "1goal_easy", train_episodes, 0)
+    eval_params = world.episode_params(env, bank, "1goal_easy", 32, 1)
+    variables = job_lib.fresh_policy(cfg, jax.random.PRNGKey(0))
+    loc = job_lib.fresh_loc(actor, cfg, jax.random.PRNGKey(1))
+    state = new_train_state(variables, loc, bc.bc_optimizer(cfg.bc), jax.random.PRNGKey(2))
+    return actor, train_params, eval_params, state, loc
+
+
+def train_bc(cfg, actor, params, state, updates: int = BC_UPDATES, log=None):
+    """`updates` BC updates on expert clips of `params`' pool -> (state, last metrics)."""
     streams = bc.initial_streams(actor, cfg.bc, params, jax.random.PRNGKey(3))
     bc_step = jax.jit(lambda s, c: bc.bc_update(actor, cfg.bc, params, s, c))
-    for _ in range(BC_UPDATES):
-        state, streams, bc_metrics = bc_step(state, streams)
+    for i in range(updates):
+        state, streams, metrics = bc_step(state, streams)
+        if log and (i % 100 == 0 or i == updates - 1):
+            log(f"bc {i}: accuracy {float(metrics['bc/accuracy']):.3f}")
+    return state, metrics
+
+
+def train_dagger(cfg, actor, params, state, updates: int = DAGGER_UPDATES, log=None):
+    """`updates` DAgger updates from the BC policy (fresh optimizer) -> (state, last metrics)."""
     state = new_train_state(state.variables, state.loc_variables, dagger.dagger_optimizer(cfg.dagger),
                             jax.random.PRNGKey(4))
     carry = actor.initial_carry(params, jax.random.PRNGKey(5), cfg.dagger.num_envs)
     dagger_step = jax.jit(lambda s, c: dagger.dagger_update(actor, cfg.dagger, params, s, c))
-    for _ in range(DAGGER_UPDATES):
-        state, carry, _ = dagger_step(state, carry)
-    return state, bc_metrics
+    for i in range(updates):
+        state, carry, metrics = dagger_step(state, carry)
+        if log and (i % 25 == 0 or i == updates - 1):
+            log(f"dagger {i}: accuracy {float(metrics['dagger/accuracy']):.3f}, "
+                f"wrong STOPs {float(metrics['dagger/wrong_stops']):.0f}")
+    return state, metrics
 
 
 def stop_probability_by_distance(actor, state, params) -> dict:
@@ -53,22 +85,15 @@ def pooled(diag: dict, buckets: tuple[str, ...]) -> float:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 17 item 7 not met yet: on a 2-core CPU (2026-12-15) greedy SR 0.00, "
-                   "P(STOP) 0.41 within 1 m vs 0.18 beyond 2 m (2.3x, 3x wanted); strict: a pass must remove this")
+@pytest.mark.xfail(strict=True, reason="issue 17 item 7 not met yet (2-core CPU, 2026-12-15, docs/RESULTS.md): greedy "
+                   "SR 0.16 after BC (0.80 on its 64 training episodes: memorised), 0.00 after DAgger; strict: a pass "
+                   "must remove this")
 def test_the_recipe_finds_the_goal_by_recognising_it():
-    cfg = tiny_config("bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "bc.stop_weight=3.0",
-                      "dagger.num_envs=16", "dagger.rollout_len=24", "dagger.lr=1e-3", "dagger.beta_updates=50",
-                      "dagger.noise=false", f"env.max_steps={EVAL_STEPS}", "agent.dropout=0.0")
-    env = world.make_env(cfg)
-    actor = Actor(env, cfg.agent)
-    bank = world.scene_bank(cfg, "train")
-    train_params = world.episode_params(env, bank, "1goal_easy", 64, 0)
-    eval_params = world.episode_params(env, bank, "1goal_easy", 32, 1)
-    variables = job_lib.fresh_policy(cfg, jax.random.PRNGKey(0))
-    loc = job_lib.fresh_loc(actor, cfg, jax.random.PRNGKey(1))
-    state = new_train_state(variables, loc, bc.bc_optimizer(cfg.bc), jax.random.PRNGKey(2))
-    state, bc_metrics = train(cfg, actor, train_params, state)
+    cfg = recipe_config()
+    actor, train_params, eval_params, state, loc = recipe_setup(cfg)
+    state, bc_metrics = train_bc(cfg, actor, train_params, state)
     assert float(bc_metrics["bc/accuracy"]) > 0.7
+    state, _ = train_dagger(cfg, actor, train_params, state)
     greedy = evaluate_pool(actor, state.variables, loc, eval_params, jax.random.PRNGKey(5), greedy=True)
     success = float(greedy["success"].mean())
     diag = stop_probability_by_distance(actor, state, eval_params)

@@ -1,0 +1,73 @@
+"""The trivial-room recipe of test_learning.py, measured after each stage (BC, then DAgger): SR on
+the held-out and the training episodes, greedy and sampled, and P(STOP) near vs far from the goal.
+
+    python -m tests.integration.learning_report [--train-episodes N] [--bc-updates N] [--dagger-updates N] [key=value ...] > report.jsonl
+
+One JSON line per (stage, pool, policy) and per stage's P(STOP) pair; progress on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+
+from memonav_jax.evaluate.batch import evaluate_pool
+from tests.integration.test_learning import (
+    BC_UPDATES,
+    DAGGER_UPDATES,
+    TRAIN_EPISODES,
+    pooled,
+    recipe_config,
+    recipe_setup,
+    stop_probability_by_distance,
+    train_bc,
+    train_dagger,
+)
+
+
+def measure(stage: str, actor, state, loc, pools: dict) -> list[dict]:
+    """Records of the policy in `state` on each pool {name: EnvParams}, greedy and sampled."""
+    rows = []
+    for pool_name, params in pools.items():
+        for greedy in (True, False):
+            r = evaluate_pool(actor, state.variables, loc, params, jax.random.PRNGKey(5), greedy=greedy)
+            stopped = r["ended_by_stop"]
+            rows.append({"stage": stage, "pool": pool_name, "policy": "greedy" if greedy else "sampled",
+                         "success": float(r["success"].mean()), "steps": float(r["steps"].mean()),
+                         "ended_by_stop": float(stopped.mean()),
+                         "stop_distance": float(r["stop_distance"][stopped].mean()) if stopped.any() else None})
+    diag = stop_probability_by_distance(actor, state, pools["held_out"])
+    rows.append({"stage": stage, "p_stop_within_1m": pooled(diag, ("lt_0.5m", "0.5_1m")),
+                 "p_stop_beyond_2m": pooled(diag, ("gt_2m",))})
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--train-episodes", type=int, default=TRAIN_EPISODES)
+    p.add_argument("--bc-updates", type=int, default=BC_UPDATES)
+    p.add_argument("--dagger-updates", type=int, default=DAGGER_UPDATES)
+    p.add_argument("overrides", nargs="*", help="config overrides on top of the recipe, e.g. dagger.lr=3e-4")
+    args = p.parse_args(argv)
+    begin = time.perf_counter()
+    log = lambda message: print(f"[{time.perf_counter() - begin:7.1f} s] {message}", file=sys.stderr, flush=True)
+    cfg = recipe_config(*args.overrides)
+    actor, train_params, eval_params, state, loc = recipe_setup(cfg, args.train_episodes)
+    pools = {"held_out": eval_params, "training": train_params}
+    state, _ = train_bc(cfg, actor, train_params, state, args.bc_updates, log=log)
+    rows = measure("bc", actor, state, loc, pools)
+    state, _ = train_dagger(cfg, actor, train_params, state, args.dagger_updates, log=log)
+    rows += measure("dagger", actor, state, loc, pools)
+    for row in rows:
+        print(json.dumps({**row, "train_episodes": args.train_episodes, "bc_updates": args.bc_updates,
+                          "dagger_updates": args.dagger_updates, "overrides": args.overrides}))
+    log("done")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
