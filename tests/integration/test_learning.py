@@ -19,15 +19,16 @@ from memonav_jax.train.state import new_train_state
 from tests.helpers import tiny_config
 
 BC_UPDATES, DAGGER_UPDATES = 600, 100
-TRAIN_EPISODES = 64
+TRAIN_EPISODES = 512  # with 64, BC memorises the goals (docs/RESULTS.md)
 EVAL_STEPS = 40
 
 
 def recipe_config(*overrides: str):
-    """The trivial-room recipe: tiny nets, 4 m room, random-phase BC (STOP 3×), then DAgger."""
+    """The trivial-room recipe: tiny nets, 4 m room, random-phase BC (STOP 3×), then DAgger with β
+    held at 0.25 or more and no critic term (its loss on unscaled returns undoes the BC policy)."""
     return tiny_config("bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "bc.stop_weight=3.0",
-                       "dagger.num_envs=16", "dagger.rollout_len=24", "dagger.lr=1e-3", "dagger.beta_updates=50",
-                       "dagger.noise=false", f"env.max_steps={EVAL_STEPS}", "agent.dropout=0.0", *overrides)
+                       "dagger.num_envs=16", "dagger.rollout_len=24", "dagger.lr=3e-4", "dagger.beta_updates=50",
+                       "dagger.beta_end=0.25", "dagger.value_coef=0.0", "dagger.noise=false", f"env.max_steps={EVAL_STEPS}", "agent.dropout=0.0", *overrides)
 
 
 def recipe_setup(cfg, train_episodes: int = TRAIN_EPISODES):
@@ -86,8 +87,8 @@ def pooled(diag: dict, buckets: tuple[str, ...]) -> float:
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="issue 17 item 7 not met yet (2-core CPU, 2026-12-15, docs/RESULTS.md): greedy "
-                   "SR 0.16 after BC (0.80 on its 64 training episodes: memorised), 0.00 after DAgger; strict: a pass "
-                   "must remove this")
+                   "SR 0.19 after DAgger (0.28 after BC), below 0.5; P(STOP) 0.42 within 1 m vs 0.05 beyond 2 m "
+                   "meets 3x; strict: a pass must remove this")
 def test_the_recipe_finds_the_goal_by_recognising_it():
     cfg = recipe_config()
     actor, train_params, eval_params, state, loc = recipe_setup(cfg)
