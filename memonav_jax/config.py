@@ -220,6 +220,7 @@ class RunConfig:
     keep_checkpoints: int = 3
     devices: int = 0  # 0 = all visible devices
     time_limit_s: float = 0.0  # > 0: checkpoint and stop after this many seconds (continue with --resume)
+    compile_ahead: bool = True  # compile the later stages' updates on host threads while earlier ones run
 
     def __post_init__(self):
         _positive("run", self, "log_every", "checkpoint_every", "keep_checkpoints")

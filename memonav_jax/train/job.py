@@ -8,9 +8,13 @@ latest checkpoint's metadata alone.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 import sys
+import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -19,14 +23,15 @@ import jax.numpy as jnp
 import optax
 
 from memonav_jax import configlib, parallel, world
+from memonav_jax.acting import imitation
 from memonav_jax.acting.actor import Actor
 from memonav_jax.acting.replay import replay_mode
 from memonav_jax.agent import policy
 from memonav_jax.checkpoint import Checkpointer, CheckpointError
 from memonav_jax.config import Config
 from memonav_jax.evaluate.batch import evaluate_pool
-from memonav_jax.acting import imitation
 from memonav_jax.train import bc, dagger, ppo, pretrain
+from memonav_jax.train.ahead import AheadCompiler
 from memonav_jax.train.logging import RunLogger, progress_bar, short_postfix
 from memonav_jax.train.plan import plan_lines, scene_generation_note
 from memonav_jax.train.state import TrainState, all_finite, new_train_state
@@ -43,7 +48,9 @@ class Preempted(Exception):
 
 LENGTH_KEYS = {"pretrain": "pretrain.steps", "bc": "bc.updates", "dagger": "dagger.updates", "ppo": "ppo.updates"}
 POOL_PURPOSE = {"bc": 2, "ppo": 3, "dagger": 5}  # seeds the stages' pool rounds apart
-BOOKKEEPING_KEYS = frozenset({"run.log_every", "run.checkpoint_every", "run.time_limit_s", "eval.every"})
+BOOKKEEPING_KEYS = frozenset({"run.log_every", "run.checkpoint_every", "run.time_limit_s", "run.compile_ahead",
+                              "eval.every"})
+POLICY_STAGES = ("bc", "dagger", "ppo")
 
 
 def stage_lengths(cfg: Config) -> dict[str, int]:
@@ -110,6 +117,10 @@ class Job:
         self.offsets = self._stage_offsets()
         self.key = jax.random.PRNGKey(cfg.run.seed)
         self._val_params = None
+        self._functions: dict[str, StageFunctions] = {}
+        self._first_pools: dict[str, object] = {}
+        self._pool_locks = {stage: threading.Lock() for stage in POOL_PURPOSE}
+        self.ahead: AheadCompiler | None = None  # set by `run` when run.compile_ahead
 
     def actor_for(self, noise: bool) -> Actor:
         """The actor whose env has actuation noise on (`noise`) or as `env.motion.noise` says."""
@@ -235,6 +246,28 @@ class Job:
             self._val_params = self.params_for(0, 9, self.val_bank, ecfg.kind, ecfg.episodes)
         return self._val_params
 
+    def first_pool(self, stage: str):
+        """`stage_pool(stage, 0)`, built once (by the stage or by its ahead compilation) and kept
+        until `release_first_pool`."""
+        with self._pool_locks[stage]:
+            if stage not in self._first_pools:
+                self._first_pools[stage] = self.stage_pool(stage, 0)
+            return self._first_pools[stage]
+
+    def release_first_pool(self, stage: str) -> None:
+        with self._pool_locks[stage]:
+            self._first_pools.pop(stage, None)
+
+    def functions(self, stage: str) -> StageFunctions:
+        """The jitted functions of policy stage `stage`, built once per job."""
+        if stage not in self._functions:
+            self._functions[stage] = stage_functions(self, stage)
+        return self._functions[stage]
+
+    def program(self, name: str, jitted: Callable) -> Callable:
+        """The ahead-compiled program `name` where one was submitted, else `jitted`."""
+        return jitted if self.ahead is None else self.ahead.take(name, jitted)
+
 
 class PoolRounds:
     """The training pools of successive rounds; while round r trains, round r + 1 is built in a
@@ -315,66 +348,123 @@ def validate(job: Job, variables, loc_variables, step: int) -> dict:
     return {"eval/success": res["success"].mean(), "eval/spl": res["spl"].mean(), "eval/steps": res["steps"].mean()}
 
 
+@dataclasses.dataclass(frozen=True)
+class StageFunctions:
+    """The jitted functions of one policy stage (BC, DAgger, PPO).
+
+    update(params, state, carry) -> (state, carry, metrics): one update on pool `params`.
+    new_carry(params, round) -> carry: the stage's envs (BC: expert streams) started on a pool.
+    probe(params, state, key) -> scalar, or None: BC's unweighted CE on one fresh clip of a pool.
+    """
+
+    optimizer: optax.GradientTransformation
+    state_key: jnp.ndarray
+    update: Callable
+    new_carry: Callable
+    probe: Callable | None = None
+
+
+STAGE_KEY_IDS = {"bc": (2, 20), "dagger": (5, 50), "ppo": (3, 4)}  # fold-ins: train-state key, carries' key
+
+
+def stage_functions(job: Job, stage: str) -> StageFunctions:
+    """Builds the jitted functions of `stage` (see `StageFunctions`)."""
+    scfg = getattr(job.cfg, stage)
+    state_id, carry_id = STAGE_KEY_IDS[stage]
+    carry_key = jax.random.fold_in(job.key, carry_id)
+    state_key = jax.random.fold_in(job.key, state_id)
+    if stage == "bc":
+        actor = job.actor
+        return StageFunctions(
+            optimizer=bc.bc_optimizer(scfg), state_key=state_key,
+            update=jax.jit(lambda p, s, c: bc.bc_update(actor, scfg, p, s, c)),
+            new_carry=jax.jit(lambda p, r: bc.initial_streams(actor, scfg, p, jax.random.fold_in(carry_key, r))),
+            probe=jax.jit(lambda p, s, k: bc.clip_ce(actor, scfg, p, s, k)))
+    actor = job.actor_for(scfg.noise)
+    module = dagger if stage == "dagger" else ppo
+    optimizer = dagger.dagger_optimizer(scfg) if stage == "dagger" else ppo.ppo_optimizer(scfg)
+    update_fn = module.dagger_update if stage == "dagger" else module.ppo_update
+    return StageFunctions(
+        optimizer=optimizer, state_key=state_key,
+        update=jax.jit(lambda p, s, c: update_fn(actor, scfg, p, s, c)),
+        new_carry=jax.jit(lambda p, r: actor.initial_carry(p, jax.random.fold_in(carry_key, r), scfg.num_envs)))
+
+
+def compile_ahead(job: Job, stage: str, variables, loc_variables) -> None:
+    """Submits the update (and BC's probe) of `stage` to `job.ahead`, compiled for the shapes of
+    its first pool and of a fresh train state of `variables` (the stages before keep the shapes)."""
+    fns = job.functions(stage)
+
+    @functools.cache
+    def shapes():
+        params = job.first_pool(stage)
+        state = jax.eval_shape(lambda v, lv: new_train_state(v, lv, fns.optimizer, fns.state_key),
+                               variables, loc_variables)
+        return params, state, jax.eval_shape(fns.new_carry, params, 0)
+
+    job.ahead.submit(f"{stage}/update", lambda: fns.update.lower(*shapes()).compile())
+    if fns.probe is not None and job.cfg.eval.every:
+        job.ahead.submit(f"{stage}/probe", lambda: fns.probe.lower(*shapes()[:2], fns.state_key).compile())
+
+
 def run_bc(job: Job, variables, loc_variables):
     """Stage 2: behaviour cloning on expert streams clipped at random phases. Returns the policy variables."""
-    cfg, bcfg = job.cfg, job.cfg.bc
-    state = new_train_state(variables, loc_variables, bc.bc_optimizer(bcfg), jax.random.fold_in(job.key, 2))
-    params0 = job.stage_pool("bc", 0)
-    new_streams = jax.jit(lambda p, r: bc.initial_streams(job.actor, bcfg, p, jax.random.fold_in(jax.random.fold_in(job.key, 20), r)))
-    streams = new_streams(params0, 0)
+    cfg = job.cfg
+    fns = job.functions("bc")
+    state = new_train_state(variables, loc_variables, fns.optimizer, fns.state_key)
+    params0 = job.first_pool("bc")
+    streams = fns.new_carry(params0, 0)
     start = 0
     if job.resume_for("bc"):
         (state, streams), start = job.restore("bc", (state, streams))
-    update = jax.jit(lambda p, s, c: bc.bc_update(job.actor, bcfg, p, s, c))
+    update = job.program("bc/update", fns.update)
     fresh = job.params_for(0, 8, job.train_bank, cfg.pool.imitation_kind, cfg.pool.size) if cfg.eval.every else None
-    probe = jax.jit(lambda p, f, s, k: bc.pool_ce(job.actor, bcfg, p, f, s, k))
+    ce = job.program("bc/probe", fns.probe) if cfg.eval.every else None
+    job.release_first_pool("bc")
+
+    def probe(params, s, u):
+        """CE on the training pool and on a pool never trained on (memorisation shows as a gap)."""
+        k_train, k_fresh = jax.random.split(jax.random.PRNGKey(u))
+        return {"bc/ce_train_pool": ce(params, s, k_train), "bc/ce_fresh_pool": ce(fresh, s, k_fresh)}
 
     def step_fn(p, s, c):
         s, c, m = update(p, s, c)
         return s, m, c
 
-    return policy_loop(job, "bc", bcfg.updates, start, state, step_fn, streams, ("bc/action_ce", "bc/accuracy"),
-                       ready_pools={0: params0}, new_carry=new_streams,
-                       probe=lambda p, s, u: probe(p, fresh, s, jax.random.PRNGKey(u)))
+    return policy_loop(job, "bc", cfg.bc.updates, start, state, step_fn, streams, ("bc/action_ce", "bc/accuracy"),
+                       ready_pools={0: params0}, new_carry=fns.new_carry, probe=probe)
+
+
+def run_rollout_stage(job: Job, stage: str, variables, loc_variables, shown: tuple[str, ...]):
+    """A stage whose updates act in envs carried across updates (DAgger, PPO): its state, its carry
+    (restarted at each pool round), resume, then `policy_loop`.  Returns the policy variables."""
+    fns = job.functions(stage)
+    state = new_train_state(variables, loc_variables, fns.optimizer, fns.state_key)
+    params0 = job.first_pool(stage)
+    carry = fns.new_carry(params0, 0)
+    start = 0
+    if job.resume_for(stage):
+        (state, carry), start = job.restore(stage, (state, carry))
+    update = job.program(f"{stage}/update", fns.update)
+    job.release_first_pool(stage)
+
+    def step_fn(p, s, c):
+        s, c, m = update(p, s, c)
+        return s, m, c
+
+    return policy_loop(job, stage, getattr(job.cfg, stage).updates, start, state, step_fn, carry, shown,
+                       ready_pools={0: params0}, new_carry=fns.new_carry)
 
 
 def run_dagger(job: Job, variables, loc_variables):
     """Stage 3: DAgger (the learner acts with noise, the expert labels). Returns the policy variables."""
-    dcfg = job.cfg.dagger
-    return run_rollout_stage(job, "dagger", dcfg, variables, loc_variables, dagger.dagger_optimizer(dcfg),
-                             dagger.dagger_update, key_ids=(5, 50),
-                             shown=("dagger/action_ce", "dagger/success", "dagger/beta"))
+    return run_rollout_stage(job, "dagger", variables, loc_variables,
+                             ("dagger/action_ce", "dagger/success", "dagger/beta"))
 
 
 def run_ppo(job: Job, variables, loc_variables):
     """Stage 4: PPO. Returns the policy variables."""
-    pcfg = job.cfg.ppo
-    return run_rollout_stage(job, "ppo", pcfg, variables, loc_variables, ppo.ppo_optimizer(pcfg), ppo.ppo_update,
-                             key_ids=(3, 4), shown=("train/success", "train/spl", "train/policy"))
-
-
-def run_rollout_stage(job: Job, stage: str, scfg, variables, loc_variables, optimizer, update_fn,
-                      key_ids: tuple[int, int], shown: tuple[str, ...]):
-    """A stage whose updates act in envs carried across updates (DAgger, PPO): its state, its carry
-    (restarted at each pool round), resume, then `policy_loop`.  key_ids: the fold-ins of the
-    stage's train-state key and of its carries' keys.  Returns the policy variables."""
-    actor = job.actor_for(scfg.noise)
-    state = new_train_state(variables, loc_variables, optimizer, jax.random.fold_in(job.key, key_ids[0]))
-    params0 = job.stage_pool(stage, 0)
-    new_carry = jax.jit(lambda p, r: actor.initial_carry(
-        p, jax.random.fold_in(jax.random.fold_in(job.key, key_ids[1]), r), scfg.num_envs))
-    carry = new_carry(params0, 0)
-    start = 0
-    if job.resume_for(stage):
-        (state, carry), start = job.restore(stage, (state, carry))
-    update = jax.jit(lambda p, s, c: update_fn(actor, scfg, p, s, c))
-
-    def step_fn(p, s, c):
-        s, c, m = update(p, s, c)
-        return s, m, c
-
-    return policy_loop(job, stage, scfg.updates, start, state, step_fn, carry, shown, ready_pools={0: params0},
-                       new_carry=new_carry)
+    return run_rollout_stage(job, "ppo", variables, loc_variables, ("train/success", "train/spl", "train/policy"))
 
 
 def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState, step_fn, carry, shown,
@@ -474,6 +564,11 @@ def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: boo
         try:
             k_pol, k_loc = jax.random.split(jax.random.fold_in(job.key, 0))
             variables, loc_variables = fresh_policy(cfg, k_pol), fresh_loc(job.actor, cfg, k_loc)
+            if cfg.run.compile_ahead and job.mesh.size == 1:  # shardings are not known ahead
+                job.ahead = AheadCompiler()
+                for stage in cfg.run.stages:
+                    if stage in POLICY_STAGES and not job.skip(stage):
+                        compile_ahead(job, stage, variables, loc_variables)
             for stage in cfg.run.stages:
                 if job.skip(stage):
                     continue
@@ -491,5 +586,7 @@ def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: boo
         except Preempted:
             return None
         finally:
+            if job.ahead is not None:
+                job.ahead.close()
             job.logger.close()
         return variables, loc_variables

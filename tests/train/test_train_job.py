@@ -11,6 +11,7 @@ import pytest
 from memonav_jax.checkpoint import Checkpointer, CheckpointError
 from memonav_jax.train import job as job_lib
 from memonav_jax.train.__main__ import main as train_main
+from memonav_jax.train.ahead import CompiledOrJitted
 from tests.helpers import TINY, assert_finite_tree, assert_trees_equal, tiny_config
 
 STAGES = "run.stages=[bc,ppo]"
@@ -44,6 +45,33 @@ def test_each_stage_validates_at_its_end_unless_eval_every_is_zero(uninterrupted
     job_lib.run(tiny_config("run.stages=[bc]", "eval.every=0"), tmp_path, tensorboard=False)
     lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert lines and not any("eval/success" in x for x in lines)
+
+
+def untimed(run_dir):
+    """metrics.jsonl without the wall-clock figures."""
+    lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in x.items() if not k.endswith(("_s", "/sps"))} for x in lines]
+
+
+def test_compiling_stages_ahead_changes_no_number(uninterrupted, tmp_path):
+    run_dir, variables, _ = uninterrupted  # compiled its stages ahead (run.compile_ahead's default)
+    plain, _ = job_lib.run(tiny_config(STAGES, "run.compile_ahead=false"), tmp_path, tensorboard=False)
+    assert_trees_equal(plain, variables)
+    assert untimed(tmp_path) == untimed(run_dir)
+
+
+def test_each_stage_runs_the_update_compiled_for_it_ahead(tmp_path, monkeypatch, capfd):
+    taken, take = {}, job_lib.AheadCompiler.take
+
+    def spy(self, name, jitted):
+        taken[name] = take(self, name, jitted)
+        return taken[name]
+
+    monkeypatch.setattr(job_lib.AheadCompiler, "take", spy)
+    job_lib.run(tiny_config(STAGES, "bc.updates=1", "ppo.updates=1"), tmp_path, tensorboard=False)
+    assert set(taken) == {"bc/update", "bc/probe", "ppo/update"}
+    assert all(isinstance(p, CompiledOrJitted) and p.uses_compiled for p in taken.values())
+    assert "W memonav_jax" not in capfd.readouterr().err
 
 
 @pytest.mark.slow
