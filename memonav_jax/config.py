@@ -90,7 +90,10 @@ class BCConfig:
 
     random_phase: the expert streams start at random phases, so clips start anywhere in an
     episode (memory and time index reset at the clip start).  stop_weight: loss weight of STOP
-    labels (the other classes weigh 1).  goal_yaw_augment: roll every goal panorama's columns by a
+    labels (the other classes weigh 1).  stop_calibrated: the weighted CE is taken on the logits
+    plus log(stop_weight) at STOP, so the weight strengthens STOP's gradient without inflating the
+    policy's own P(STOP) (a weighted CE alone learns P(STOP) × stop_weight, renormalised; logit
+    adjustment, Menon et al. 2021).  goal_yaw_augment: roll every goal panorama's columns by a
     fresh random shift each update (a free 360° rotation; the policy is not rotation invariant).
     """
 
@@ -101,6 +104,7 @@ class BCConfig:
     max_grad_norm: float = 1.0
     aux_coef: float = 1.0
     stop_weight: float = 1.0
+    stop_calibrated: bool = False
     random_phase: bool = True
     goal_yaw_augment: bool = True
 
@@ -116,6 +120,7 @@ class DAggerConfig:
     wrong_stop: a learner STOP the expert would not make executes the expert's action ("expert")
     or ends the episode ("end").  noise: actuation noise on while acting, as at evaluation.
     value_coef, gamma, gae_lambda: the critic is fitted to these rollouts' GAE returns.
+    stop_weight, stop_calibrated: as in `BCConfig`.
     goal_yaw_augment: each pool round's goal panoramas rolled by a random column shift per goal.
     """
 
@@ -126,6 +131,7 @@ class DAggerConfig:
     max_grad_norm: float = 1.0
     aux_coef: float = 1.0
     stop_weight: float = 1.0
+    stop_calibrated: bool = False
     value_coef: float = 0.5
     gamma: float = 0.99
     gae_lambda: float = 0.95

@@ -31,12 +31,14 @@ def bc_optimizer(cfg: BCConfig) -> optax.GradientTransformation:
     return clipped_adam(cfg.max_grad_norm, cfg.lr)
 
 
-def imitation_parts(out, labels, records, stop_weight: float) -> dict:
+def imitation_parts(out, labels, records, stop_weight: float, stop_calibrated: bool = False) -> dict:
     """Class-weighted CE of outputs (T, B, ...) against expert labels (T, B), the auxiliary losses,
-    accuracy, per-action accuracy (acc/...) and the STOP share of the labels."""
+    accuracy, per-action accuracy (acc/...) and the STOP share of the labels.  stop_calibrated: the
+    weighted CE sees the logits plus log(stop_weight) at STOP (see `BCConfig`)."""
     weight = imitation.class_weights(labels, stop_weight)
     ones = jnp.ones_like(records.reward)
-    parts = {"action_ce": losses.behaviour_cloning_loss(out.logits, labels, weight),
+    seen = losses.stop_adjusted(out.logits, stop_weight) if stop_calibrated else out.logits
+    parts = {"action_ce": losses.behaviour_cloning_loss(seen, labels, weight),
              "action_ce_unweighted": losses.behaviour_cloning_loss(out.logits, labels, ones)}
     parts["have_been"], parts["distance"] = losses.auxiliary_losses(
         out.have_been_logit, out.distance_logit, records.have_been, records.target_score, ones)
@@ -60,7 +62,7 @@ def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig, env_params: 
     """The BC objective of a clip (T, B): weighted CE + aux_coef · (have-been + distance)."""
     variables = {"params": params, "batch_stats": state.batch_stats}
     out = actor.replay(variables, env_params, start, records, key, train=train, loc_variables=state.loc_variables)
-    parts = imitation_parts(out, records.action, records, cfg.stop_weight)
+    parts = imitation_parts(out, records.action, records, cfg.stop_weight, cfg.stop_calibrated)
     parts.update(stop_parts(actor, env_params, records, out.logits, jnp.argmax(out.logits, -1) == STOP))
     total = parts["action_ce"] + cfg.aux_coef * (parts["have_been"] + parts["distance"])
     return total, parts

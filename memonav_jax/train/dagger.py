@@ -41,7 +41,7 @@ def dagger_loss(params, state: TrainState, actor: Actor, cfg: DAggerConfig, env_
     variables = {"params": params, "batch_stats": state.batch_stats}
     out = actor.replay(variables, env_params, start, segment.records, key, train=True, remat=cfg.remat,
                        loc_variables=state.loc_variables)
-    parts = bc.imitation_parts(out, segment.expert_action, segment.records, cfg.stop_weight)
+    parts = bc.imitation_parts(out, segment.expert_action, segment.records, cfg.stop_weight, cfg.stop_calibrated)
     parts.update(bc.stop_parts(actor, env_params, segment.records, out.logits, segment.learner_action == STOP))
     parts["value"] = 0.5 * jnp.square(out.value - returns).mean()
     total = (parts["action_ce"] + cfg.value_coef * parts["value"]

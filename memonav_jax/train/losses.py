@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from memonav_jax.env.navenv import STOP
+
 
 def gae(reward, value, done, last_value, gamma: float, lam: float):
     """Generalised advantage estimation over a rollout segment.
@@ -104,3 +106,10 @@ def behaviour_cloning_loss(logits, expert_action, weight):
     """Cross-entropy of the policy's logits (T, B, A) against expert actions (T, B), weighted (T, B)."""
     ce = -categorical_log_prob(logits, expert_action)
     return (ce * weight).sum() / jnp.maximum(weight.sum(), 1.0)
+
+
+def stop_adjusted(logits, stop_weight: float):
+    """logits (..., A) with log(stop_weight) added at STOP.  A CE that weighs STOP labels by w has
+    its optimum at softmax(z) ∝ w·p(STOP), p(others); taken on these logits, its optimum is
+    softmax(logits) = p, the unweighted conditional (logit adjustment)."""
+    return logits.at[..., STOP].add(jnp.log(jnp.float32(stop_weight)).astype(logits.dtype))

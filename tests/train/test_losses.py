@@ -1,5 +1,6 @@
 """GAE and the PPO / BC loss pieces against hand computations."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -77,3 +78,26 @@ def test_auxiliary_losses():
                                        jnp.array([[0.5, 1.0]]), jnp.ones((1, 2)))
     assert float(hb) == pytest.approx(np.log(2.0), rel=1e-5)
     assert float(dist) == pytest.approx((0.0 + 0.25) / 2, rel=1e-5)
+
+
+def test_stop_weighted_ce_on_adjusted_logits_learns_the_unweighted_probabilities():
+    """Fit one state's logits to labels drawn with probabilities p: a STOP weight w alone learns
+    P(STOP) inflated w-fold (then renormalised); on `stop_adjusted` logits it learns p itself."""
+    from memonav_jax.env.navenv import STOP
+    p = jnp.array([0.05, 0.5, 0.25, 0.2]).at[STOP].set(0.05)
+    p = p / p.sum()
+    labels = jnp.repeat(jnp.arange(4), jnp.round(p * 400).astype(jnp.int32), total_repeat_length=400)[:, None]
+    weight, w = jnp.where(labels == STOP, 5.0, 1.0), 5.0
+
+    def fit(adjust):
+        def loss(z):
+            logits = jnp.broadcast_to(z, (400, 1, 4))
+            seen = losses.stop_adjusted(logits, w) if adjust else logits
+            return losses.behaviour_cloning_loss(seen, labels, weight)
+        descend = jax.jit(lambda z0: jax.lax.fori_loop(0, 3000, lambda _, z: z - jax.grad(loss)(z), z0))
+        return jax.nn.softmax(descend(jnp.zeros(4)))
+
+    empirical = jnp.bincount(labels[:, 0], length=4) / 400
+    inflated = empirical.at[STOP].multiply(w)
+    np.testing.assert_allclose(fit(adjust=True), empirical, atol=2e-3)
+    np.testing.assert_allclose(fit(adjust=False), inflated / inflated.sum(), atol=2e-3)
