@@ -81,6 +81,23 @@ def test_stop_signal_checkpoints_at_the_next_update_and_prints_the_resume_comman
     assert f"run dir: {run_dir}" in err and stage in err  # the start-up plan
 
 
+def test_a_stop_signal_does_not_wait_for_the_compilation_of_a_later_stage(tmp_path):
+    """SIGINT in pretraining while BC and PPO compile on the ahead-of-time threads: the job exits
+    at once with its checkpoint (those threads are daemons; XLA cannot cancel a compilation)."""
+    run_dir = tmp_path / "run"
+    process = start_training(run_dir, "run.stages=[pretrain,bc,ppo]", "pretrain.steps=500",
+                             "run.checkpoint_every=1000", "pretrain.eval_every=1000")
+    wait_for(lambda: len(records(run_dir)) >= 2, process, "the second logged update")
+    process.send_signal(signal.SIGINT)
+    started = time.monotonic()
+    process.wait(timeout=120)
+    out, err = output(run_dir)
+    assert process.returncode == 130, err[-3000:]
+    assert time.monotonic() - started < 30
+    assert "Traceback" not in err and "Fatal" not in err
+    assert "with a checkpoint at step" in out
+
+
 def comparable(record: dict) -> dict:
     return {k: v for k, v in record.items() if not k.endswith(TIMING_SUFFIXES)}
 
