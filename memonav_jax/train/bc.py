@@ -96,11 +96,3 @@ def clip_ce(actor: Actor, cfg: BCConfig, env_params: EnvParams, state: TrainStat
     start = actor.shard(policy.initial_agent_state(actor.cfg, cfg.num_envs))
     _, parts = bc_loss(state.params, state, actor, cfg, env_params, start, records, k_loss, train=False)
     return parts["action_ce_unweighted"]
-
-
-def pool_ce(actor: Actor, cfg: BCConfig, train_params: EnvParams, fresh_params: EnvParams, state: TrainState,
-            key) -> dict:
-    """CE on the training pool and on a pool never trained on (memorisation shows as a gap)."""
-    k_train, k_fresh = jax.random.split(key)
-    return {"bc/ce_train_pool": clip_ce(actor, cfg, train_params, state, k_train),
-            "bc/ce_fresh_pool": clip_ce(actor, cfg, fresh_params, state, k_fresh)}
