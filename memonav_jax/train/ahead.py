@@ -31,8 +31,8 @@ def warn(message: str) -> None:
 
 
 class CompiledOrJitted:
-    """Calls a compiled executable; on its first call, falls back for good to the jitted function if
-    the executable refuses the arguments (TypeError / ValueError of a signature mismatch)."""
+    """Calls a compiled executable; if its first call fails (a shape, dtype, sharding or device
+    mismatch), falls back for good to the jitted function, which raises any error that is not one."""
 
     def __init__(self, name: str, compiled, jitted: Callable):
         self.name, self._compiled, self._jitted = name, compiled, jitted
@@ -49,9 +49,9 @@ class CompiledOrJitted:
             return self._compiled(*args)
         try:
             out = self._compiled(*args)
-        except (TypeError, ValueError) as exc:
-            warn(f"the ahead-compiled {self.name} does not take this stage's arguments ({str(exc)[:200]}); "
-                 "compiling it again")
+        except Exception as exc:  # noqa: BLE001 -- a genuine error recurs in the jitted call below
+            warn(f"the ahead-compiled {self.name} does not take this stage's arguments "
+                 f"({type(exc).__name__}: {str(exc)[:200]}); compiling it again")
             self._compiled = None
             return self._jitted(*args)
         self._checked = True
