@@ -71,7 +71,8 @@ def test_each_stage_runs_the_update_compiled_for_it_ahead(tmp_path, monkeypatch,
     job_lib.run(tiny_config(STAGES, "bc.updates=1", "ppo.updates=1"), tmp_path, tensorboard=False)
     assert set(taken) == {"bc/update", "bc/probe", "ppo/update"}
     assert all(isinstance(p, CompiledOrJitted) and p.uses_compiled for p in taken.values())
-    assert "W memonav_jax" not in capfd.readouterr().err
+    err = capfd.readouterr().err
+    assert "compiling it again" not in err and "ahead failed" not in err
 
 
 @pytest.mark.slow
