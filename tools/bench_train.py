@@ -1,7 +1,8 @@
-"""End-to-end training throughput of one stage (BC or PPO) in env-steps/s, one JSON line per run.
+"""End-to-end training throughput of one stage (BC, DAgger or PPO) in env-steps/s, one JSON line per run.
 
     python -m tools.bench_train --config configs/memonav.yaml --stage ppo --updates 5
     python -m tools.bench_train --config configs/memonav.yaml --stage bc --replay scan
+    python -m tools.bench_train --config configs/memonav.yaml --stage dagger
     python -m tools.bench_train --config configs/quick.yaml --updates 1      # CPU smoke run
 
 --replay auto takes the replay the config implies (`acting.replay.replay_mode`), scan forces the
@@ -31,7 +32,7 @@ from memonav_jax.cli import entry_point, parse_with_overrides, refusing
 from tools import bench_pieces
 from tools.timing import progress as timing_progress
 
-STAGES = ("bc", "ppo")
+STAGES = ("bc", "dagger", "ppo")
 REPLAYS = ("auto", "parallel", "scan")
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 
@@ -84,9 +85,11 @@ def bc_gflop_per_env_step(gflop: dict[str, float]) -> float:
 def model_gflop_per_env_step(stage: str, actor, cfg, params, state, key) -> float:
     """Model GFLOP of one env-step of `stage`, from the pieces compiled alone."""
     gflop = piece_gflop(actor, cfg, params, state.variables, state.loc_variables, key)
-    total = (bc_gflop_per_env_step(gflop) if stage == "bc"
-             else bench_pieces.ppo_gflop_per_env_step(gflop, cfg.ppo.epochs, cfg.ppo.remat))
-    return total
+    if stage == "bc":
+        return bc_gflop_per_env_step(gflop)
+    if stage == "dagger":  # PPO's rollout (the expert's labels cost no model FLOPs), one replay pass
+        return bench_pieces.ppo_gflop_per_env_step(gflop, 1, cfg.dagger.remat)
+    return bench_pieces.ppo_gflop_per_env_step(gflop, cfg.ppo.epochs, cfg.ppo.remat)
 
 
 def peak_bytes() -> int | None:
@@ -102,7 +105,7 @@ def stage_setup(stage: str, actor, cfg, params, key, mesh):
     import jax
 
     from memonav_jax import parallel
-    from memonav_jax.train import bc, ppo
+    from memonav_jax.train import bc, dagger, ppo
     from memonav_jax.train.job import fresh_loc, fresh_policy
     from memonav_jax.train.state import new_train_state
 
@@ -112,6 +115,11 @@ def stage_setup(stage: str, actor, cfg, params, key, mesh):
         carry = jax.jit(actor.initial_carry, static_argnums=2)(params, key, cfg.ppo.num_envs)
         update = lambda p, s, c: ppo.ppo_update(actor, cfg.ppo, p, s, c)
         steps = cfg.ppo.num_envs * cfg.ppo.rollout_len
+    elif stage == "dagger":
+        state = new_train_state(variables, loc_variables, dagger.dagger_optimizer(cfg.dagger), key)
+        carry = jax.jit(actor.initial_carry, static_argnums=2)(params, key, cfg.dagger.num_envs)
+        update = lambda p, s, c: dagger.dagger_update(actor, cfg.dagger, p, s, c)
+        steps = cfg.dagger.num_envs * cfg.dagger.rollout_len
     else:
         state = new_train_state(variables, loc_variables, bc.bc_optimizer(cfg.bc), key)
         carry = jax.jit(lambda p, k: bc.initial_streams(actor, cfg.bc, p, k))(params, key)

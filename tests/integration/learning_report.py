@@ -1,5 +1,6 @@
 """The trivial-room recipe of test_learning.py, measured after each stage (BC, then DAgger): SR on
-the held-out and the training episodes, greedy and sampled, and P(STOP) near vs far from the goal.
+the held-out and the training episodes, greedy and sampled, each also with every episode given another
+episode's goal panoramas (what the goal image is worth), and P(STOP) near vs far from the goal.
 
     python -m tests.integration.learning_report [--train-episodes N] [--bc-updates N] [--dagger-updates N] [key=value ...] > report.jsonl
 
@@ -14,6 +15,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 
 from memonav_jax.evaluate.batch import evaluate_pool
 from tests.integration.test_learning import (
@@ -46,6 +48,13 @@ def measure(stage: str, actor, state, loc, pools: dict) -> list[dict]:
     return rows
 
 
+def with_shuffled_goals(params):
+    """`params` with episode i given episode i+1's goal panoramas (the goal positions unchanged):
+    a policy that navigates by its goal image loses success here; one that ignores it does not."""
+    roll = lambda images: jnp.roll(images, 1, axis=0)
+    return params.replace(goal_rgb=roll(params.goal_rgb), goal_depth=roll(params.goal_depth))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--train-episodes", type=int, default=TRAIN_EPISODES)
@@ -57,7 +66,9 @@ def main(argv=None) -> int:
     log = lambda message: print(f"[{time.perf_counter() - begin:7.1f} s] {message}", file=sys.stderr, flush=True)
     cfg = recipe_config(*args.overrides)
     actor, train_params, eval_params, state, loc = recipe_setup(cfg, args.train_episodes)
-    pools = {"held_out": eval_params, "training": train_params}
+    pools = {"held_out": eval_params, "training": train_params,
+             "held_out_shuffled_goals": with_shuffled_goals(eval_params),
+             "training_shuffled_goals": with_shuffled_goals(train_params)}
     state, _ = train_bc(cfg, actor, train_params, state, args.bc_updates, log=log)
     rows = measure("bc", actor, state, loc, pools)
     state, _ = train_dagger(cfg, actor, train_params, state, args.dagger_updates, log=log)

@@ -45,6 +45,14 @@ def test_bench_train_times_a_bc_update_with_the_scan_replay(capsys):
     assert record["num_envs"] == 4 and record["env_steps_per_s"] > 0 and "scan replay" in err
 
 
+@pytest.mark.slow
+def test_bench_train_times_a_dagger_update(capsys):
+    record, err = _bench(capsys, "--stage", "dagger", "--no-flops")
+    assert (record["stage"], record["replay"]) == ("dagger", "parallel")
+    assert record["env_steps_per_update"] == 4 * 5  # TINY: dagger.num_envs=4, dagger.rollout_len=5
+    assert record["num_envs"] == 4 and record["env_steps_per_s"] > 0 and "timed update 1/1" in err
+
+
 def test_bc_flop_model_counts_the_expert_render_and_the_rematerialised_replay():
     gflop = dict(render=1.0, f_loc=10.0, f_vis_forward=100.0, f_vis_grad=1000.0, agent_forward=1e4, agent_grad=1e5)
     expert, replay = 1 + 10, 1 + 1000 + 1e5
