@@ -28,6 +28,7 @@ from flax import serialization, traverse_util
 
 from memonav_jax import __version__, configlib
 from memonav_jax.agent import policy
+from memonav_jax.agent.observation import ImageObservation
 from memonav_jax.cli import entry_point, refusing
 from memonav_jax.exported import ARTEFACTS, BATCH, FORMAT, FORMAT_VERSION, OBS_KEYS, describe_inputs
 
@@ -48,16 +49,17 @@ def state_template(agent_cfg, batch: int = 1) -> dict:
 
 
 def make_step_fn(actor):
-    """The pure step exported: plain dicts in and out, no Flax objects in the signature."""
+    """The pure step exported: plain dicts in and out, no Flax objects in the signature.
+
+    params is the `Agent`'s variables {"policy", "loc"}; obs the dict of `OBS_KEYS`, made an
+    `ImageObservation` here (with goal_match, `Agent.step` embeds the goal with F_loc itself).
+    """
     template = policy.initial_agent_state(actor.cfg, 1)
 
     def step(params, obs, state, episode_start, goal_changed):
         agent_state = serialization.from_state_dict(template, state)
-        loc = actor.localise(params["loc"], obs)
-        if actor.cfg.goal_match:
-            obs = {**obs, "goal_loc": actor.localise_goals(params["loc"], obs)}
-        out, new_state = policy.agent_step(params["policy"], agent_state, obs, loc, episode_start, goal_changed,
-                                           actor.cfg, jax.random.PRNGKey(0), train=False)
+        out, new_state = actor.agent.step(params, agent_state, ImageObservation.from_dict(obs), episode_start,
+                                          goal_changed, jax.random.PRNGKey(0), train=False)
         return out.logits, out.value, serialization.to_state_dict(new_state)
 
     return step

@@ -50,10 +50,12 @@ def agent_inputs(cfg, key, batch: int):
     import jax.numpy as jnp
 
     from memonav_jax.agent import policy
+    from memonav_jax.agent.observation import EmbeddedObservation
 
     k_e, k_g, k_l = jax.random.split(key, 3)
     dim = cfg.agent.embed_dim
-    obs = {"embedding": jax.random.normal(k_e, (batch, dim)), "goal_embedding": jax.random.normal(k_g, (batch, dim))}
+    obs = EmbeddedObservation(embedding=jax.random.normal(k_e, (batch, dim)),
+                              goal_embedding=jax.random.normal(k_g, (batch, dim)))
     flags = jnp.zeros((batch,), bool)
     return policy.initial_agent_state(cfg.agent, batch), obs, jax.random.normal(k_l, (batch, dim)), flags, flags
 
@@ -64,15 +66,16 @@ def pieces(actor, cfg, env_params, variables, loc_variables, key, panoramas: int
     import jax.numpy as jnp
 
     from memonav_jax.agent import policy
+    from memonav_jax.agent.observation import ImageObservation
 
     ep = actor.reset(env_params, key, panoramas).episode
     observe = jax.vmap(actor.env.observation_at, in_axes=(None, 0, 0, 0, 0))
     render = lambda p, e: observe(p, e.episode, e.goal_index, e.pose, e.step)
-    obs = jax.jit(render)(env_params, ep)
-    encode = lambda v, o: policy.encode_panoramas(v, actor.cfg, o["rgb"], o["depth"])
+    panorama = ImageObservation.from_dict(jax.jit(render)(env_params, ep)).current
+    encode = lambda v, pano: policy.encode_panoramas(v, actor.cfg, pano.rgb, pano.depth)
 
-    def encode_grad(params, o):
-        loss = lambda pr: encode({**variables, "params": pr}, o).astype(jnp.float32).sum()
+    def encode_grad(params, pano):
+        loss = lambda pr: encode({**variables, "params": pr}, pano).astype(jnp.float32).sum()
         return jax.grad(loss)(params)
 
     state, a_obs, loc, start, changed = agent_inputs(cfg, key, envs)
@@ -84,9 +87,9 @@ def pieces(actor, cfg, env_params, variables, loc_variables, key, panoramas: int
 
     return {
         "render": (render, (env_params, ep), panoramas),
-        "f_loc": (actor.localise, (loc_variables, obs), panoramas),
-        "f_vis_forward": (encode, (variables, obs), panoramas),
-        "f_vis_grad": (encode_grad, (variables["params"], obs), panoramas),
+        "f_loc": (actor.localise, (loc_variables, panorama), panoramas),
+        "f_vis_forward": (encode, (variables, panorama), panoramas),
+        "f_vis_grad": (encode_grad, (variables["params"], panorama), panoramas),
         "agent_forward": (step, (variables["params"],), envs),
         "agent_grad": (jax.grad(step), (variables["params"],), envs),
     }

@@ -3,9 +3,11 @@
 A segment stores, per step, only what replays it (DESIGN.md "PPO storage"): the pose and episode
 indices (the panorama is re-rendered from them), the frozen F_loc embedding (the memory is rebuilt
 from it), the flags and the PPO quantities — never a 100×512 memory per step.  The agent state at
-the segment start is kept once.  With agent.goal_match the goal's F_loc embedding (obs["goal_loc"])
+the segment start is kept once.  With agent.goal_match the goal's F_loc embedding (obs.goal_loc)
 is not stored either: rollouts read it from a pool table (`goal_loc_table`), replays encode each
 distinct goal of the segment once (F_loc is frozen, so both equal the per-step value).
+
+The env's observation dict becomes the agent's typed observation here (`Actor.observation`).
 """
 
 from __future__ import annotations
@@ -20,8 +22,10 @@ from memonav_jax import parallel
 from memonav_jax.acting import goal_cache
 from memonav_jax.acting import replay as replay_lib
 from memonav_jax.agent import policy
+from memonav_jax.agent.agent import Agent
 from memonav_jax.agent.agent_config import AgentConfig
-from memonav_jax.agent.encoders import LocalizationEncoder, RunningMeanAndVar, encoder_input
+from memonav_jax.agent.encoders import RunningMeanAndVar, encoder_input
+from memonav_jax.agent.observation import EmbeddedObservation, ImageObservation, Panorama
 from memonav_jax.env.navenv import EnvParams, NavEnv, NavState
 
 GOAL_SLOTS_PER_ENV = 4  # distinct goals per env a replayed segment encodes in one batch (goal_cache)
@@ -88,21 +92,21 @@ class Actor:
         self.env = env
         self.cfg = agent_config
         self.mesh = mesh  # a `data` mesh: env-batched arrays made inside jit are pinned to it
-        self.loc_net = LocalizationEncoder(base_width=agent_config.loc_base_width, out_dim=agent_config.embed_dim,
-                                           dtype=policy.compute_dtype(agent_config))
+        self.agent = Agent(agent_config)
+        self.loc_net = self.agent.loc_net
 
-    def localise(self, loc_variables, obs) -> jnp.ndarray:
-        """(B, D) F_loc embeddings of a batch of observations (frozen: no gradient)."""
-        emb = self.loc_net.apply(loc_variables, obs["rgb"], obs["depth"])
-        return jax.lax.stop_gradient(emb)
+    @staticmethod
+    def observation(state: NavState) -> ImageObservation:
+        """The agent's observation of the env observations state.obs (B envs)."""
+        return ImageObservation.from_dict(state.obs)
 
-    def localise_goals(self, loc_variables, obs) -> jnp.ndarray:
-        """(B, D) F_loc embeddings of the goal panoramas obs["goal_rgb"], obs["goal_depth"]."""
-        return self.localise(loc_variables, {"rgb": obs["goal_rgb"], "depth": obs["goal_depth"]})
+    def localise(self, loc_variables, panorama: Panorama) -> jnp.ndarray:
+        """(B, D) F_loc embeddings of a batch of panoramas (frozen: no gradient)."""
+        return self.agent.localise({"loc": loc_variables}, panorama)
 
     def encode_loc(self, loc_variables):
         """F_loc as a `goal_cache.Encode`: (rgb (N, H, W, 3), depth (N, H, W, 1)) -> (N, D)."""
-        return lambda rgb, depth: self.localise(loc_variables, {"rgb": rgb, "depth": depth.astype(jnp.float32)})
+        return lambda rgb, depth: self.localise(loc_variables, Panorama(rgb=rgb, depth=depth.astype(jnp.float32)))
 
     def shard(self, tree):
         """Pins env-batched arrays to the mesh's `data` axis (identity without a mesh)."""
@@ -163,12 +167,12 @@ class Actor:
         agent.goal_match; without it F_loc embeds the goal panoramas of this step."""
         state = carry.env_state
         k_net, k_sample = jax.random.split(key)
-        loc = self.localise(loc_variables, state.obs)
-        obs = state.obs
+        obs = self.observation(state)
+        loc = self.localise(loc_variables, obs.current)
         if self.cfg.goal_match:
-            obs = {**obs, "goal_loc": self.step_goal_loc(loc_variables, state, goal_loc_table)}
+            obs = obs.replace(goal_loc=self.step_goal_loc(loc_variables, state, goal_loc_table))
         if goal_table is not None:
-            obs = with_goal_embedding(obs, goal_table[state.episode.episode, state.episode.goal_index])
+            obs = obs.with_goal_embedding(goal_table[state.episode.episode, state.episode.goal_index])
         out, agent_state = policy.agent_step(
             variables, carry.agent_state, obs, loc, state.info["episode_start"], state.info["goal_changed"],
             self.cfg, k_net, train=False, forgetting=forgetting,
@@ -184,7 +188,7 @@ class Actor:
     def step_goal_loc(self, loc_variables, state: NavState, goal_loc_table=None) -> jnp.ndarray:
         """(B, D) F_loc embedding of each env's current goal, from the table when given."""
         if goal_loc_table is None:
-            return self.localise_goals(loc_variables, state.obs)
+            return self.localise(loc_variables, self.observation(state).goal)
         return goal_loc_table[state.episode.episode, state.episode.goal_index]
 
     def policy_segment(self, variables, loc_variables, env_params, carry: RolloutCarry, key, length: int):
@@ -214,7 +218,7 @@ class Actor:
         and the returned state's observations are rendered once at the end.
         """
         state, records, stats = self.expert_steps(env_params, env_state, length)
-        loc = self.over_segment(env_params, records, lambda obs: self.localise(loc_variables, obs))
+        loc = self.over_segment(env_params, records, lambda obs: self.localise(loc_variables, obs.current))
         return self.observe(env_params, state), records.replace(loc=loc), stats
 
     def expert_steps(self, env_params, env_state: NavState, length: int):
@@ -233,23 +237,26 @@ class Actor:
         return state, records, sum_stats(stats)
 
     def over_segment(self, env_params, records: StepRecord, fn, remat: bool = False):
-        """fn(obs of B envs) -> (B, ...) applied to every step of a stored segment (T, B), its
-        observations re-rendered from the stored poses, ≈ PANORAMAS_PER_BATCH panoramas per call.
+        """fn(ImageObservation of B envs) -> (B, ...) applied to every step of a stored segment (T, B),
+        its observations re-rendered from the stored poses, ≈ PANORAMAS_PER_BATCH panoramas per call.
         remat: recompute each batch in the backward pass instead of storing its activations."""
         observe = jax.vmap(self.env.observation_at, in_axes=(None, 0, 0, 0, 0))
-        one_step = lambda rec: fn(observe(env_params, rec.episode, rec.goal_index, rec.pose, rec.step))
+        render = lambda rec: ImageObservation.from_dict(observe(env_params, rec.episode, rec.goal_index, rec.pose,
+                                                                rec.step))
+        one_step = lambda rec: fn(render(rec))
         steps, batch = records.action.shape
         return jax.lax.map(jax.checkpoint(one_step) if remat else one_step, records,
                            batch_size=max(1, min(steps, PANORAMAS_PER_BATCH // batch)))
 
-    def updated_input_stats(self, batch_stats: dict, obs) -> dict:
+    def updated_input_stats(self, batch_stats: dict, obs: ImageObservation) -> dict:
         """F_vis's running input statistics merged with a batch of observations (current + goal).
 
         Once per update, on the segment's first observations: the reference updates them on every
         training forward pass; once per update over B·2 panoramas gives the same estimate cheaply.
         """
         stats = batch_stats["visual_encoder"]["input_norm"]
-        x = jnp.concatenate([encoder_input(obs["rgb"], obs["depth"]), encoder_input(obs["goal_rgb"], obs["goal_depth"])])
+        x = jnp.concatenate([encoder_input(obs.current.rgb, obs.current.depth),
+                             encoder_input(obs.goal.rgb, obs.goal.depth)])
         _, new = RunningMeanAndVar().apply({"batch_stats": stats}, x, True, mutable=["batch_stats"])
         encoder_stats = {**batch_stats["visual_encoder"], "input_norm": new["batch_stats"]}
         return {**batch_stats, "visual_encoder": encoder_stats}
@@ -267,13 +274,13 @@ class Actor:
         loc_variables: F_loc's variables, needed with agent.goal_match (the goals' F_loc embeddings).
         """
         encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
-        goals = self.segment_goals(encode, env_params, records)
-        goal_locs = self.segment_goal_locs(loc_variables, env_params, records)
-        frames = self.over_segment(env_params, records, lambda obs: encode(obs["rgb"], obs["depth"]), remat=remat)
+        frames = self.over_segment(env_params, records, lambda obs: encode(obs.current.rgb, obs.current.depth),
+                                   remat=remat)
+        obs = EmbeddedObservation(embedding=frames, goal_embedding=self.segment_goals(encode, env_params, records),
+                                  goal_loc=self.segment_goal_locs(loc_variables, env_params, records))
         if replay_lib.replay_mode(self.cfg, train) == "parallel":
-            return replay_lib.parallel_replay(self.cfg, variables, start, records, frames, goals, key, train, remat,
-                                              goal_locs)
-        return replay_lib.scan_replay(self.cfg, variables, start, records, frames, goals, key, train, remat, goal_locs)
+            return replay_lib.parallel_replay(self.cfg, variables, start, records, obs, key, train, remat)
+        return replay_lib.scan_replay(self.cfg, variables, start, records, obs, key, train, remat)
 
     def segment_goals(self, encode, env_params, records: StepRecord) -> jnp.ndarray:
         """(T, B, D) `encode` of each step's goal panorama, once per distinct goal of the segment."""
@@ -288,12 +295,6 @@ class Actor:
             raise ValueError("agent.goal_match=true: Actor.replay needs loc_variables (F_loc's variables) to embed "
                              "the segment's goals; pass loc_variables=state.loc_variables.")
         return jax.lax.stop_gradient(self.segment_goals(self.encode_loc(loc_variables), env_params, records))
-
-
-def with_goal_embedding(obs: dict, goal_embedding: jnp.ndarray) -> dict:
-    """`obs` with the goal panoramas replaced by their embedding (B, D)."""
-    kept = {k: v for k, v in obs.items() if k not in ("goal_rgb", "goal_depth")}
-    return {**kept, "goal_embedding": goal_embedding}
 
 
 def sum_stats(stats: EpisodeStats) -> EpisodeStats:

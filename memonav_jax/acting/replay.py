@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from memonav_jax.acting import memory_tables
 from memonav_jax.agent import policy
 from memonav_jax.agent.agent_config import AgentConfig
+from memonav_jax.agent.observation import EmbeddedObservation
 from memonav_jax.agent.policy import MapFeatures, MemoNavNet
 
 ReplayMode = Literal["parallel", "scan"]
@@ -40,23 +41,24 @@ def replay_mode(cfg: AgentConfig, train: bool) -> ReplayMode:
     return "parallel"
 
 
-def parallel_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState, records, frames: jnp.ndarray,
-                    goals: jnp.ndarray, key, train: bool = True, remat: bool = True,
-                    goal_locs: jnp.ndarray | None = None) -> policy.PolicyOutput:
+def parallel_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState, records, obs: EmbeddedObservation,
+                    key, train: bool = True, remat: bool = True) -> policy.PolicyOutput:
     """The agent's outputs (T, B, ...) along a stored segment, the map branch batched over time.
 
     start: AgentState (B, ...) before the segment; records: StepRecord (T, B) (loc, episode_start,
-    goal_changed, action are read); frames, goals: (T, B, D) F_vis embeddings of the current and
-    goal panoramas; key: split into one key per step as the step-by-step replay does; goal_locs:
-    (T, B, D) F_loc embeddings of each step's goal, required with cfg.goal_match (else unused).
+    goal_changed, action are read); obs: EmbeddedObservation (T, B, D) of each step, the F_vis
+    embeddings of the current and goal panoramas and, required with cfg.goal_match (else unused),
+    goal_loc the F_loc embeddings of each step's goal; key: split into one key per step as the
+    step-by-step replay does.
     """
     if replay_mode(cfg, train) != "parallel":
         raise ValueError(f"the parallel replay is not exact for this config (ltm={cfg.ltm!r}, forgetting "
                          f"active={cfg.forgetting_active(train)}, replay={cfg.replay!r}); use the scan replay.")
-    _check_goal_locs(cfg, goal_locs, records.loc.shape)
+    _check_goal_locs(cfg, obs.goal_loc, records.loc.shape)
     keys = jax.random.split(key, records.action.shape[0])
+    frames, goals = obs.embedding, obs.goal_embedding
     if cfg.has_map:
-        mapped = map_branch(cfg, variables, start, records, frames, goals, keys, train, remat, goal_locs)
+        mapped = map_branch(cfg, variables, start, records, frames, goals, keys, train, remat, obs.goal_loc)
     else:
         mapped = frame_branch(cfg, variables, start, records, frames, goals, keys, train, remat)
     prev_action = jnp.concatenate([start.prev_action[None], records.action[:-1]], axis=0)
@@ -64,36 +66,30 @@ def parallel_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState,
     return jax.vmap(lambda h, m: MemoNavNet(cfg).apply(variables, h, m, method=MemoNavNet.heads))(x, mapped)
 
 
-def scan_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState, records, frames: jnp.ndarray,
-                goals: jnp.ndarray, key, train: bool = True, remat: bool = True,
-                goal_locs: jnp.ndarray | None = None) -> policy.PolicyOutput:
+def scan_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState, records, obs: EmbeddedObservation,
+                key, train: bool = True, remat: bool = True) -> policy.PolicyOutput:
     """The step-by-step replay: `policy.agent_step` in a `lax.scan` over the segment (T, B).
 
     Arguments as `parallel_replay`; valid for every config (forgetting, recurrent LTM included).
     """
-    _check_goal_locs(cfg, goal_locs, records.loc.shape)
-    if goal_locs is None:
-        goal_locs = jnp.zeros(records.loc.shape[:2] + (0,), jnp.float32)
+    _check_goal_locs(cfg, obs.goal_loc, records.loc.shape)
 
     def body(state, xs):
-        rec, frame, goal, goal_loc, k = xs
-        obs = {"embedding": frame, "goal_embedding": goal}
-        if cfg.goal_match:
-            obs["goal_loc"] = goal_loc
-        out, state = policy.agent_step(variables, state, obs, rec.loc, rec.episode_start, rec.goal_changed,
+        rec, step_obs, k = xs
+        out, state = policy.agent_step(variables, state, step_obs, rec.loc, rec.episode_start, rec.goal_changed,
                                        cfg, k, train=train)
         return state.replace(prev_action=rec.action), out
 
     if remat:
         body = jax.checkpoint(body)
     keys = jax.random.split(key, records.action.shape[0])
-    return jax.lax.scan(body, start, (records, frames, goals, goal_locs, keys))[1]
+    return jax.lax.scan(body, start, (records, obs, keys))[1]
 
 
-def _check_goal_locs(cfg: AgentConfig, goal_locs, loc_shape) -> None:
-    if cfg.goal_match and (goal_locs is None or goal_locs.shape != tuple(loc_shape)):
-        got = None if goal_locs is None else goal_locs.shape
-        raise ValueError(f"agent.goal_match=true: the replay needs goal_locs, the (T, B, D) = {tuple(loc_shape)} "
+def _check_goal_locs(cfg: AgentConfig, goal_loc, loc_shape) -> None:
+    if cfg.goal_match and (goal_loc is None or goal_loc.shape != tuple(loc_shape)):
+        got = None if goal_loc is None else goal_loc.shape
+        raise ValueError(f"agent.goal_match=true: the replay needs obs.goal_loc, the (T, B, D) = {tuple(loc_shape)} "
                          f"F_loc embeddings of each step's goal, got {got}.")
 
 

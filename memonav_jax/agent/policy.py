@@ -31,9 +31,10 @@ Departures from the paper / reference code, with reasons:
 - GATv2 runs over padded neighbour lists (`graph_impl="neighbours"`, width `max_degree`, most
   recently visited neighbours kept); `graph_impl="dense"` is the reference's full form.
 - F_vis encodes the current and goal panoramas in one batch of 2B (so its running input
-  statistics, when updated, see both at once, as the reference's two calls do in sequence).  A
-  cached goal embedding can be passed as obs["goal_embedding"] instead of the goal images, and a
-  precomputed current embedding as obs["embedding"] (training replays batch F_vis over time).
+  statistics, when updated, see both at once, as the reference's two calls do in sequence).  The
+  observation's type picks the path (`observation.py`): an `ImageObservation` is encoded in that
+  one batch, a `CachedGoalObservation` brings the goal's embedding (rollouts' goal table), an
+  `EmbeddedObservation` both (training replays batch F_vis over time).
 - Policy fusion 3D → 2D → H (1536 → 1024 → 512 at paper sizes); the reference's fixed numbers.
 - CNN-LSTM (paper supp. "Reproduction of CNNLSTM"): PE(step) is added to e_cur ("positional
   embeddings added to the encoded observations"), concat[e_goal, e_cur] → Linear(H); the last F of
@@ -42,7 +43,7 @@ Departures from the paper / reference code, with reasons:
 - goal_match (beyond the paper, off in the paper's configs): s_node = cos(m_i, F_loc(goal)) (0 on
   slots not retained) is one more input column of the goal-fusion MLP of each node, and s_cur =
   cos(F_loc(current), F_loc(goal)) one more input of the policy-fusion MLP; the goal's F_loc
-  embedding comes as obs["goal_loc"].  Off, the parameter tree is the paper model's.
+  embedding comes as obs.goal_loc.  Off, the parameter tree is the paper model's.
 - The action is not sampled here: the caller samples from `logits` and stores the executed action
   with `state.replace(prev_action=action)` (teacher forcing feeds the expert's action instead).
 """
@@ -57,15 +58,16 @@ import jax.numpy as jnp
 from flax import struct
 
 from memonav_jax.agent import memory as graph_memory
+from memonav_jax.agent import observation
 from memonav_jax.agent.agent_config import AgentConfig
 from memonav_jax.agent.decoders import AttentionDecoder, Projection
 from memonav_jax.agent.encoders import VisualEncoder
 from memonav_jax.agent.graph import GCN, GATv2, sinusoidal_time_encoding, split_global_node, with_global_node
 from memonav_jax.agent.memory import GraphMemory
+from memonav_jax.agent.observation import CachedGoalObservation, EmbeddedObservation, ImageObservation, Observation
 
 NO_ACTION = -1  # prev_action before the first action of an episode (embedding row 0)
 CNNLSTM_MEMORY_SLOTS = 2  # the CNN-LSTM keeps a placeholder memory of the minimum size
-OBS_IMAGE_KEYS = ("rgb", "depth", "goal_rgb", "goal_depth")
 
 
 @struct.dataclass
@@ -218,23 +220,21 @@ class MemoNavNet(nn.Module):
         return GATv2(cfg.embed_dim, cfg.graph_layers, cfg.dropout, cfg.max_degree, cfg.graph_impl,
                      cfg.graph_gather, dtype=dtype)
 
-    def __call__(self, obs: dict, state: AgentState, episode_start: jnp.ndarray, train: bool = False,
+    def __call__(self, obs: Observation, state: AgentState, episode_start: jnp.ndarray, train: bool = False,
                  forgetting: bool = False, update_stats: bool = False, loc_embedding=None):
         """One step for a batch.
 
-        obs: rgb (B, H, W, 3) uint8, depth (B, H, W, 1) f32, goal_rgb, goal_depth (same shapes),
-        or goal_embedding (B, D) instead of the goal images, or embedding and goal_embedding
-        (B, D) instead of all images (F_vis computed outside, `encode_panoramas`).  state: the AgentState of this step
-        (memory already updated with this observation, step = its time).  episode_start (B,) bool
-        zeroes the LSTM state, the previous action, the recurrent LTM and the frames.
-        forgetting: honour memory.forgotten (else every valid node is retained).
-        update_stats: update F_vis's input statistics (needs mutable=['batch_stats']).
-        loc_embedding: (B, D) F_loc embedding of the observation, read with obs["goal_loc"] (B, D)
-        only when cfg.goal_match.  Returns (PolicyOutput, RecurrentCarry).
+        obs: an `observation.Observation` of B envs (its type picks the F_vis path, `encode`).
+        state: the AgentState of this step (memory already updated with this observation, step =
+        its time).  episode_start (B,) bool zeroes the LSTM state, the previous action, the
+        recurrent LTM and the frames.  forgetting: honour memory.forgotten (else every valid node
+        is retained).  update_stats: update F_vis's input statistics (needs
+        mutable=['batch_stats']).  loc_embedding: (B, D) F_loc embedding of the observation, read
+        with obs.goal_loc (B, D) only when cfg.goal_match.  Returns (PolicyOutput, RecurrentCarry).
         """
         e_cur, e_goal = self.encode(obs, update_stats)
         if self.cfg.has_map:
-            match = (loc_embedding, obs["goal_loc"]) if self.cfg.goal_match else None
+            match = (loc_embedding, obs.goal_loc) if self.cfg.goal_match else None
             mapped = self.map_features(e_cur, e_goal, state.memory, state.step, state.ltm, episode_start, train,
                                        forgetting, match)
             frames = state.frames
@@ -248,14 +248,19 @@ class MemoNavNet(nn.Module):
         out = self.heads(x, mapped)
         return out, RecurrentCarry(lstm_h=lstm_h, lstm_c=lstm_c, frames=frames)
 
-    def encode(self, obs: dict, update_stats: bool = False):
-        """F_vis of the current and goal panoramas: -> (e_cur (B, D), e_goal (B, D)) float32."""
-        if "embedding" in obs:
-            return obs["embedding"], obs["goal_embedding"]
-        if "goal_embedding" in obs:
-            return self.visual_encoder(obs["rgb"], obs["depth"], update_stats), obs["goal_embedding"]
-        rgb = jnp.concatenate([obs["rgb"], obs["goal_rgb"]], axis=0)
-        depth = jnp.concatenate([obs["depth"], obs["goal_depth"]], axis=0)
+    def encode(self, obs: Observation, update_stats: bool = False):
+        """F_vis of the current and goal panoramas: -> (e_cur (B, D), e_goal (B, D)) float32.
+
+        By the type of obs: EmbeddedObservation gives both as they are, CachedGoalObservation
+        encodes the current panorama, ImageObservation both panoramas in one batch of 2B.
+        """
+        observation.check_kind(obs)
+        if isinstance(obs, EmbeddedObservation):
+            return obs.embedding, obs.goal_embedding
+        if isinstance(obs, CachedGoalObservation):
+            return self.visual_encoder(obs.current.rgb, obs.current.depth, update_stats), obs.goal_embedding
+        rgb = jnp.concatenate([obs.current.rgb, obs.goal.rgb], axis=0)
+        depth = jnp.concatenate([obs.current.depth, obs.goal.depth], axis=0)
         both = self.visual_encoder(rgb, depth, update_stats)
         return jnp.split(both, 2, axis=0)
 
@@ -421,16 +426,14 @@ def initial_agent_state(cfg: AgentConfig, batch: int) -> AgentState:
     )
 
 
-def dummy_observation(batch: int, obs_shape: tuple[int, int], goal_loc_dim: int | None = None) -> dict:
-    """An all-zero obs dict for `batch` panoramas of obs_shape (H, W), with a zero
+def dummy_observation(batch: int, obs_shape: tuple[int, int], goal_loc_dim: int | None = None) -> ImageObservation:
+    """An all-zero ImageObservation of `batch` panoramas of obs_shape (H, W), with a zero
     goal_loc (B, goal_loc_dim) when goal_loc_dim is given (cfg.goal_match)."""
     height, width = _checked_obs_shape(obs_shape)
-    rgb = jnp.zeros((batch, height, width, 3), jnp.uint8)
-    depth = jnp.zeros((batch, height, width, 1), jnp.float32)
-    obs = {"rgb": rgb, "depth": depth, "goal_rgb": rgb, "goal_depth": depth}
-    if goal_loc_dim is not None:
-        obs["goal_loc"] = jnp.zeros((batch, goal_loc_dim), jnp.float32)
-    return obs
+    panorama = observation.Panorama(rgb=jnp.zeros((batch, height, width, 3), jnp.uint8),
+                                    depth=jnp.zeros((batch, height, width, 1), jnp.float32))
+    goal_loc = None if goal_loc_dim is None else jnp.zeros((batch, goal_loc_dim), jnp.float32)
+    return ImageObservation(current=panorama, goal=panorama, goal_loc=goal_loc)
 
 
 def init_params(cfg: AgentConfig, key, obs_shape: tuple[int, int] = (64, 252)) -> dict:
@@ -438,19 +441,18 @@ def init_params(cfg: AgentConfig, key, obs_shape: tuple[int, int] = (64, 252)) -
     k_params, k_dropout, k_ltm = jax.random.split(key, 3)
     state = initial_agent_state(cfg, 1)
     rngs = {"params": k_params, "dropout": k_dropout, "ltm": k_ltm}
-    if not cfg.goal_match:
-        return MemoNavNet(cfg).init(rngs, dummy_observation(1, obs_shape), state, jnp.ones((1,), bool))
-    obs = dummy_observation(1, obs_shape, cfg.embed_dim)
-    loc = jnp.zeros((1, cfg.embed_dim), jnp.float32)
+    obs = dummy_observation(1, obs_shape, cfg.embed_dim if cfg.goal_match else None)
+    loc = jnp.zeros((1, cfg.embed_dim), jnp.float32) if cfg.goal_match else None
     return MemoNavNet(cfg).init(rngs, obs, state, jnp.ones((1,), bool), loc_embedding=loc)
 
 
-def agent_step(params: dict, state: AgentState, obs: dict, loc_embedding, episode_start, goal_changed,
+def agent_step(params: dict, state: AgentState, obs: Observation, loc_embedding, episode_start, goal_changed,
                cfg: AgentConfig, key, train: bool = False, forgetting: bool | None = None):
     """One pure agent step for a batch of B envs.
 
     params: the variables {'params', 'batch_stats'}.  state: AgentState of the previous step.
-    obs: see `MemoNavNet.__call__` (with goal_match, obs["goal_loc"] (B, D) too).  loc_embedding: (B, D) F_loc embedding of obs (ignored, may be
+    obs: an `observation.Observation` of the B envs (with goal_match, obs.goal_loc (B, D) too;
+    checked by its `validate`).  loc_embedding: (B, D) F_loc embedding of obs (ignored, may be
     None, for cnnlstm).  episode_start, goal_changed: (B,) bool.  key: PRNG key (dropout when
     train; the random_node LTM).  train, forgetting: static Python bools; forgetting None →
     cfg.forgetting_active(train).  Order: step_memory (localise; reset at episode start; restore
@@ -461,7 +463,7 @@ def agent_step(params: dict, state: AgentState, obs: dict, loc_embedding, episod
     """
     forgetting = _resolve_forgetting(cfg, train, forgetting)
     episode_start, goal_changed = _checked_flags(state, episode_start, goal_changed)
-    _check_obs(obs, state.step.shape[0], cfg)
+    observation.validate(obs, cfg, state.step.shape[0])
     step = jnp.where(episode_start, 0, state.step + 1).astype(jnp.int32)
     memory = state.memory
     if cfg.has_map:
@@ -521,41 +523,6 @@ def _checked_flags(state: AgentState, episode_start, goal_changed):
     return flags
 
 
-def _check_obs(obs: dict, batch: int, cfg: AgentConfig) -> None:
-    if cfg.goal_match:
-        _check_goal_loc(obs, batch, cfg)
-    if "embedding" in obs:
-        for k in ("embedding", "goal_embedding"):
-            if k not in obs or obs[k].shape != (batch, cfg.embed_dim):
-                got = obs[k].shape if k in obs else "nothing"
-                raise ValueError(f"obs['embedding'] needs obs['goal_embedding'] too, both (B, D) = "
-                                 f"{(batch, cfg.embed_dim)}; obs[{k!r}] is {got}.")
-        return
-    needed = ("rgb", "depth") + (() if "goal_embedding" in obs else ("goal_rgb", "goal_depth"))
-    missing = [k for k in needed if k not in obs]
-    if missing:
-        raise ValueError(f"obs lacks {missing}; it needs rgb, depth and goal_rgb, goal_depth (or "
-                         "goal_embedding (B, D)).")
-    if obs["rgb"].ndim != 4 or obs["rgb"].shape[0] != batch or obs["rgb"].shape[-1] != 3:
-        raise ValueError(f"obs['rgb'] must be (B={batch}, H, W, 3) uint8, got {obs['rgb'].shape}.")
-    image = obs["rgb"].shape[:3]
-    for k in needed[1:]:
-        want = image + (1,) if "depth" in k else obs["rgb"].shape
-        if obs[k].shape != want:
-            raise ValueError(f"obs[{k!r}] must have shape {want} to match obs['rgb'], got {obs[k].shape}.")
-    if "goal_embedding" in obs and obs["goal_embedding"].shape != (batch, cfg.embed_dim):
-        raise ValueError(f"obs['goal_embedding'] must be (B, D) = {(batch, cfg.embed_dim)}, got "
-                         f"{obs['goal_embedding'].shape}.")
-
-
-def _check_goal_loc(obs: dict, batch: int, cfg: AgentConfig) -> None:
-    want = (batch, cfg.embed_dim)
-    got = jnp.shape(obs["goal_loc"]) if "goal_loc" in obs else None
-    if got != want:
-        raise ValueError(f"agent.goal_match=true needs obs['goal_loc'], the (B, D) = {want} F_loc embeddings of "
-                         f"the goal panoramas (`Actor.localise_goals`), got {'nothing' if got is None else got}.")
-
-
 def _checked_obs_shape(obs_shape) -> tuple[int, int]:
     if len(obs_shape) != 2 or any(not isinstance(n, int) or n < 1 for n in obs_shape):
         raise ValueError(f"obs_shape must be (H, W) positive ints, e.g. (64, 252), got {obs_shape!r}.")
@@ -567,6 +534,6 @@ def encode_panoramas(variables: dict, cfg: AgentConfig, rgb: jnp.ndarray, depth:
 
     Equal to the e_cur / e_goal `MemoNavNet` computes from the same images (F_vis has no dropout
     and its input statistics are read, not updated), so it can be computed outside the step and
-    passed as obs["embedding"] / obs["goal_embedding"].
+    passed in an `EmbeddedObservation` / `CachedGoalObservation`.
     """
     return MemoNavNet(cfg).apply(variables, rgb, depth.astype(jnp.float32), method=MemoNavNet.encode_panoramas)

@@ -77,7 +77,7 @@ def bc_update(actor: Actor, cfg: BCConfig, env_params: EnvParams, state: TrainSt
     """One BC update on the next clip of every expert stream. Returns (state, streams, metrics)."""
     key, k_aug, k_loss = jax.random.split(state.key, 3)
     start = actor.shard(policy.initial_agent_state(actor.cfg, cfg.num_envs))
-    state = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, streams.obs))
+    state = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, actor.observation(streams)))
     streams, records, stats = imitation.expert_clip(actor, state.loc_variables, env_params, streams, cfg.clip_len)
     seen = imitation.augment_goal_yaw(env_params, k_aug) if cfg.goal_yaw_augment else env_params
     grads, parts = jax.grad(bc_loss, has_aux=True)(state.params, state, actor, cfg, seen, start, records, k_loss)

@@ -54,7 +54,7 @@ def dagger_update(actor: Actor, cfg: DAggerConfig, env_params: EnvParams, state:
     key, k_roll, k_loss = jax.random.split(state.key, 3)
     beta = beta_at(cfg, state.update)
     start = carry.agent_state
-    state = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, carry.env_state.obs))
+    state = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, actor.observation(carry.env_state)))
     carry, segment, stats, last_value = imitation.learner_segment(
         actor, state.variables, state.loc_variables, env_params, carry, k_roll, cfg.rollout_len, beta, cfg.wrong_stop)
     rec = segment.records

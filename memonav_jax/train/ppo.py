@@ -68,7 +68,7 @@ def ppo_update(actor: Actor, cfg: PPOConfig, env_params: EnvParams, state: Train
     start = carry.agent_state
     warmup = state.update < cfg.value_warmup_updates
     expert_weight = losses.decayed(cfg.expert_coef, cfg.expert_decay_updates, state.update)
-    state = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, carry.env_state.obs))
+    state = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, actor.observation(carry.env_state)))
     carry, records, labels, stats, last_value = rollout(actor, cfg, env_params, state, carry, k_roll)
     advantages, returns = losses.gae(records.reward, records.value, records.done, last_value, cfg.gamma, cfg.gae_lambda)
     advantages = losses.normalise(advantages)

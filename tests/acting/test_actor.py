@@ -14,6 +14,7 @@ from memonav_jax import world
 from memonav_jax.acting import goal_cache
 from memonav_jax.acting.actor import Actor
 from memonav_jax.agent import policy
+from memonav_jax.agent.observation import Panorama
 from tests.helpers import tiny_config
 
 
@@ -95,8 +96,8 @@ def test_goal_match_replay_reproduces_the_rollout(setup):
     table = actor.goal_loc_table(loc_variables, params, length + 1, num_envs)
     assert table is not None  # the rollout uses the table
     p, k = params.goal_rgb.shape[:2]
-    direct = actor.localise_goals(loc_variables, {"goal_rgb": params.goal_rgb.reshape(p * k, *hw, 3),
-                                                  "goal_depth": params.goal_depth.reshape(p * k, *hw, 1)})
+    direct = actor.localise(loc_variables, Panorama(rgb=params.goal_rgb.reshape(p * k, *hw, 3),
+                                                    depth=params.goal_depth.reshape(p * k, *hw, 1)))
     np.testing.assert_allclose(table.reshape(p * k, -1), direct, rtol=1e-5, atol=1e-5)
     carry = actor.initial_carry(params, jax.random.PRNGKey(4), num_envs)
     segment = jax.jit(actor.policy_segment, static_argnums=(5,))

@@ -71,7 +71,8 @@ def test_expert_segment_equals_a_rendering_scan(setup):
         action = expert(params, s)
         nxt = actor.env_step(params, s, action)
         zeros = jnp.zeros(action.shape, jnp.float32)
-        return nxt, actor.record(s, actor.localise(loc_variables, s.obs), action, zeros, zeros, nxt)
+        loc = actor.localise(loc_variables, actor.observation(s).current)
+        return nxt, actor.record(s, loc, action, zeros, zeros, nxt)
 
     want_state, want = jax.jit(lambda s: jax.lax.scan(body, s, None, length=LENGTH))(env_state)
     assert_trees_equal(records.replace(loc=want.loc), want)

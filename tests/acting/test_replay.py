@@ -12,6 +12,7 @@ from memonav_jax.acting.actor import StepRecord
 from memonav_jax.agent import memory as graph_memory
 from memonav_jax.agent import policy
 from memonav_jax.agent.agent_config import ABLATIONS, ablation_config, variant_config
+from memonav_jax.agent.observation import EmbeddedObservation
 
 SMALL = dict(embed_dim=16, hidden=16, capacity=4, vis_base_width=4, loc_base_width=4, ffn=16, heads=2,
              action_embed=4, max_degree=3, vis_blocks=(1, 1, 1, 1), time_table=64, forget_fraction=0.5,
@@ -37,9 +38,11 @@ def _records(key, steps: int, dim: int, first_is_start: bool) -> StepRecord:
         done=zeros.astype(bool), have_been=zeros, target_score=zeros)
 
 
-def _embeddings(key, steps: int, dim: int):
+def _embeddings(key, steps: int, dim: int, goal_locs=None) -> EmbeddedObservation:
+    """Random F_vis embeddings (steps, ENVS, dim) of the current and goal panoramas, with goal_locs."""
     k_frame, k_goal = jax.random.split(key)
-    return jax.random.normal(k_frame, (steps, ENVS, dim)), jax.random.normal(k_goal, (steps, ENVS, dim))
+    return EmbeddedObservation(embedding=jax.random.normal(k_frame, (steps, ENVS, dim)),
+                               goal_embedding=jax.random.normal(k_goal, (steps, ENVS, dim)), goal_loc=goal_locs)
 
 
 def _goal_locs(cfg, key, records: StepRecord):
@@ -52,20 +55,18 @@ def _goal_locs(cfg, key, records: StepRecord):
 def _mid_episode_start(cfg, variables, key) -> policy.AgentState:
     """The agent state after WARMUP acting steps (forgetting as at evaluation, as PPO rollouts act)."""
     records = _records(jax.random.fold_in(key, 1), WARMUP, cfg.embed_dim, first_is_start=True)
-    frames, goals = _embeddings(jax.random.fold_in(key, 2), WARMUP, cfg.embed_dim)
-    goal_locs = _goal_locs(cfg, jax.random.fold_in(key, 8), records)
-    goal_locs = frames if goal_locs is None else goal_locs  # unread without goal_match
+    obs = _embeddings(jax.random.fold_in(key, 2), WARMUP, cfg.embed_dim,
+                      _goal_locs(cfg, jax.random.fold_in(key, 8), records))
 
     def act(state, xs):
-        rec, frame, goal, goal_loc, k = xs
-        obs = {"embedding": frame, "goal_embedding": goal, "goal_loc": goal_loc}
-        _, state = policy.agent_step(variables, state, obs, rec.loc, rec.episode_start, rec.goal_changed, cfg, k,
-                                     train=False)
+        rec, step_obs, k = xs
+        _, state = policy.agent_step(variables, state, step_obs, rec.loc, rec.episode_start, rec.goal_changed, cfg,
+                                     k, train=False)
         return state.replace(prev_action=rec.action), None
 
     keys = jax.random.split(key, WARMUP)
     run = jax.jit(lambda xs: jax.lax.scan(act, policy.initial_agent_state(cfg, ENVS), xs)[0])
-    return run((records, frames, goals, goal_locs, keys))
+    return run((records, obs, keys))
 
 
 PARALLEL_CONFIGS = {
@@ -86,14 +87,14 @@ def _replay_pair(cfg, train: bool):
     variables = jax.jit(policy.init_params, static_argnums=(0, 2))(cfg, jax.random.PRNGKey(0), (8, 32))
     start = _mid_episode_start(cfg, variables, key)
     records = _records(jax.random.fold_in(key, 3), STEPS, cfg.embed_dim, first_is_start=False)
-    frames, goals = _embeddings(jax.random.fold_in(key, 4), STEPS, cfg.embed_dim)
-    goal_locs = _goal_locs(cfg, jax.random.fold_in(key, 9), records)
+    obs = _embeddings(jax.random.fold_in(key, 4), STEPS, cfg.embed_dim,
+                      _goal_locs(cfg, jax.random.fold_in(key, 9), records))
     weights = jax.random.normal(jax.random.fold_in(key, 5), (STEPS, ENVS, 4 + 3))
     k_replay = jax.random.fold_in(key, 6)
 
     def loss_and_out(fn, params):
         v = {**variables, "params": params}
-        out = fn(cfg, v, start, records, frames, goals, k_replay, train, True, goal_locs)
+        out = fn(cfg, v, start, records, obs, k_replay, train, True)
         scalars = jnp.stack([out.value, out.have_been_logit, out.distance_logit], -1)
         loss = (out.logits * weights[..., :4]).sum() + (scalars * weights[..., 4:]).sum() + out.goal_attention.sum()
         return loss, out

@@ -17,6 +17,7 @@ from memonav_jax.agent.agent_config import ABLATIONS, AgentConfig, ablation_conf
 from memonav_jax.agent.decoders import AttentionDecoder
 from memonav_jax.agent.encoders import VisualEncoder
 from memonav_jax.agent.graph import GATv2, sinusoidal_time_encoding, with_global_node
+from memonav_jax.agent.observation import ImageObservation, Panorama
 
 OBS = (16, 63)
 B = 2
@@ -49,11 +50,12 @@ MASK_CONFIGS = {
 
 
 def random_obs(seed, lead=(B,)):
-    """An obs dict of random panoramas with leading axes `lead` (numpy-built: no compiles)."""
+    """An ImageObservation of random panoramas with leading axes `lead` (numpy-built: no compiles)."""
     rng = np.random.default_rng(seed)
     rgb = lambda: jnp.asarray(rng.integers(0, 256, (*lead, *OBS, 3), dtype=np.uint8))
     depth = lambda: jnp.asarray(rng.uniform(size=(*lead, *OBS, 1)).astype(np.float32))
-    return {"rgb": rgb(), "depth": depth(), "goal_rgb": rgb(), "goal_depth": depth()}
+    current_rgb, current_depth, goal_rgb, goal_depth = rgb(), depth(), rgb(), depth()
+    return ImageObservation(current=Panorama(current_rgb, current_depth), goal=Panorama(goal_rgb, goal_depth))
 
 
 def random_units(seed, shape):
@@ -241,8 +243,8 @@ def hand_assembled_memonav(variables, obs, state, cfg):
     p, d = variables["params"], cfg.embed_dim
     vis = {"params": p["visual_encoder"], "batch_stats": variables["batch_stats"]["visual_encoder"]}
     encoder = VisualEncoder(cfg.vis_base_width, d, cfg.vis_blocks)
-    e_cur = encoder.apply(vis, obs["rgb"], obs["depth"])
-    e_goal = encoder.apply(vis, obs["goal_rgb"], obs["goal_depth"])
+    e_cur = encoder.apply(vis, obs.current.rgb, obs.current.depth)
+    e_goal = encoder.apply(vis, obs.goal.rgb, obs.goal.depth)
     mem = state.memory
     keep = mem.valid & ~mem.forgotten
     time_code = sinusoidal_time_encoding(state.step[:, None] - mem.last_visit, d, cfg.time_table)
@@ -550,7 +552,7 @@ def test_goal_match_reads_only_the_cosines_to_the_goal():
     loc = jnp.asarray(random_units(6, (B, cfg.embed_dim)))
     goal_loc = jnp.asarray(random_units(7, (B, cfg.embed_dim)))
     net = policy.MemoNavNet(cfg)
-    run = jax.jit(lambda g, l: net.apply(variables, {**obs, "goal_loc": g}, state, jnp.zeros(B, bool),
+    run = jax.jit(lambda g, l: net.apply(variables, obs.replace(goal_loc=g), state, jnp.zeros(B, bool),
                                          forgetting=True, loc_embedding=l, rngs={"ltm": jax.random.PRNGKey(0)})[0])
     base = run(goal_loc, loc)
     np.testing.assert_allclose(run(3.0 * goal_loc, 0.5 * loc).logits, base.logits, rtol=1e-5, atol=1e-6)

@@ -12,6 +12,7 @@ import pytest
 from memonav_jax import configlib, exported, world
 from memonav_jax.acting.actor import Actor
 from memonav_jax.agent import policy
+from memonav_jax.agent.observation import ImageObservation
 from memonav_jax.checkpoint import Checkpointer
 from memonav_jax.export import main as export_main
 from memonav_jax.train import job as job_lib
@@ -59,8 +60,9 @@ def test_exported_step_equals_the_live_model(trained, batch):
         obs = observations(cfg, batch, t)
         start = jnp.full((batch,), t == 0)
         changed = jnp.zeros((batch,), bool)
-        out_live, state_live = policy.agent_step(variables, state_live, obs, actor.localise(loc, obs), start, changed,
-                                                 cfg.agent, jax.random.PRNGKey(0))
+        live = ImageObservation.from_dict(obs)
+        out_live, state_live = policy.agent_step(variables, state_live, live, actor.localise(loc, live.current), start,
+                                                 changed, cfg.agent, jax.random.PRNGKey(0))
         logits, value, state_exp = loaded.step(obs, state_exp, start, changed)
         np.testing.assert_allclose(logits, out_live.logits, atol=1e-5, rtol=1e-5)
         np.testing.assert_allclose(value, out_live.value, atol=1e-5, rtol=1e-5)
@@ -71,7 +73,7 @@ def test_exported_step_equals_the_live_model(trained, batch):
 
 @pytest.mark.slow
 def test_exported_goal_match_step_embeds_the_goal_itself_and_equals_the_live_model(tmp_path_factory):
-    """With agent.goal_match the exported step computes the goal's F_loc embedding (obs["goal_loc"]
+    """With agent.goal_match the exported step computes the goal's F_loc embedding (obs.goal_loc
     of the live model) from the goal panoramas, so it takes the same inputs as any export."""
     cfg, actor, variables, loc, out = export_untrained(tmp_path_factory, "agent.goal_match=true")
     assert cfg.agent.goal_match
@@ -90,16 +92,17 @@ def test_exported_goal_match_step_embeds_the_goal_itself_and_equals_the_live_mod
     for t in range(3):
         obs = observations(cfg, batch, 10 + t)
         start, changed = jnp.full((batch,), t == 0), jnp.full((batch,), t == 2)
-        live_obs = {**obs, "goal_loc": actor.localise_goals(loc, obs)}
-        out_live, next_live = policy.agent_step(variables, state_live, live_obs, actor.localise(loc, obs), start,
-                                                changed, cfg.agent, jax.random.PRNGKey(0))
+        live = ImageObservation.from_dict(obs)
+        live_obs = live.replace(goal_loc=actor.localise(loc, live.goal))
+        out_live, next_live = policy.agent_step(variables, state_live, live_obs, actor.localise(loc, live.current),
+                                                start, changed, cfg.agent, jax.random.PRNGKey(0))
         logits, value, state_exp = loaded.step(obs, state_exp, start, changed)
         np.testing.assert_allclose(logits, out_live.logits, atol=1e-7, rtol=1e-4)  # untrained logits are ~1e-3
         np.testing.assert_allclose(value, out_live.value, atol=1e-7, rtol=1e-4)
         if t == 1:  # the goal match is live: another goal embedding changes the outputs
-            other_goal = {**live_obs, "goal_loc": jnp.roll(live_obs["goal_loc"], 1, axis=0)}
-            out_other, _ = policy.agent_step(variables, state_live, other_goal, actor.localise(loc, obs), start,
-                                             changed, cfg.agent, jax.random.PRNGKey(0))
+            other_goal = live_obs.replace(goal_loc=jnp.roll(live_obs.goal_loc, 1, axis=0))
+            out_other, _ = policy.agent_step(variables, state_live, other_goal, actor.localise(loc, live.current),
+                                             start, changed, cfg.agent, jax.random.PRNGKey(0))
             assert not np.allclose(out_other.logits, out_live.logits, atol=1e-7, rtol=1e-4)
         action = jnp.argmax(out_live.logits, -1).astype(jnp.int32)
         state_live = next_live.replace(prev_action=action)

@@ -123,7 +123,7 @@ def test_bc_trains_on_the_rolled_goal_panoramas(setup):
     _, k_aug, k_loss = jax.random.split(state.key, 3)
     _, records, _ = imitation.expert_clip(actor, loc, params, streams, T)
     start = policy.initial_agent_state(cfg.agent, 4)
-    st = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, streams.obs))
+    st = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, actor.observation(streams)))
     rolled = imitation.augment_goal_yaw(params, k_aug)
     _, by_hand = bc.bc_loss(st.params, st, actor, cfg.bc, rolled, start, records, k_loss)
     np.testing.assert_allclose(on, by_hand["action_ce"], rtol=1e-5)
