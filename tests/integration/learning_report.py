@@ -15,7 +15,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 
 from memonav_jax.evaluate.batch import evaluate_pool
 from tests.integration.test_learning import (
@@ -28,6 +27,7 @@ from tests.integration.test_learning import (
     stop_probability_by_distance,
     train_bc,
     train_dagger,
+    with_shuffled_goals,
 )
 
 
@@ -46,13 +46,6 @@ def measure(stage: str, actor, state, loc, pools: dict) -> list[dict]:
     rows.append({"stage": stage, "p_stop_within_1m": pooled(diag, ("lt_0.5m", "0.5_1m")),
                  "p_stop_beyond_2m": pooled(diag, ("gt_2m",))})
     return rows
-
-
-def with_shuffled_goals(params):
-    """`params` with episode i given episode i+1's goal panoramas (the goal positions unchanged):
-    a policy that navigates by its goal image loses success here; one that ignores it does not."""
-    roll = lambda images: jnp.roll(images, 1, axis=0)
-    return params.replace(goal_rgb=roll(params.goal_rgb), goal_depth=roll(params.goal_depth))
 
 
 def main(argv=None) -> int:

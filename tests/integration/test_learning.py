@@ -25,8 +25,10 @@ EVAL_STEPS = 40
 
 def recipe_config(*overrides: str):
     """The trivial-room recipe: tiny nets, 4 m room, random-phase BC (STOP 3×), then DAgger with β
-    held at 0.25 or more and no critic term (its loss on unscaled returns undoes the BC policy)."""
-    return tiny_config("bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "bc.stop_weight=3.0",
+    held at 0.25 or more and no critic term (its loss on unscaled returns undoes the BC policy).
+    F_vis has two stages, so an 8×32 panorama leaves a 1×4 map (four stages leave 1×1, a near
+    global pool that loses the goal's direction: docs/RESULTS.md)."""
+    return tiny_config("agent.vis_blocks=[1,1]", "bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "bc.stop_weight=3.0",
                        "dagger.num_envs=16", "dagger.rollout_len=24", "dagger.lr=3e-4", "dagger.beta_updates=50",
                        "dagger.beta_end=0.25", "dagger.value_coef=0.0", "dagger.noise=false", f"env.max_steps={EVAL_STEPS}", "agent.dropout=0.0", *overrides)
 
@@ -80,6 +82,13 @@ def stop_probability_by_distance(actor, state, params) -> dict:
                                     actor.env.config.success_distance, jnp.ones_like(distance, bool))
 
 
+def with_shuffled_goals(params):
+    """`params` with episode i given episode i+1's goal panoramas (the goal positions unchanged):
+    a policy that navigates by its goal image loses success here; one that ignores it does not."""
+    roll = lambda images: jnp.roll(images, 1, axis=0)
+    return params.replace(goal_rgb=roll(params.goal_rgb), goal_depth=roll(params.goal_depth))
+
+
 def pooled(diag: dict, buckets: tuple[str, ...]) -> float:
     steps = sum(float(diag[f"stop/steps_{b}"]) for b in buckets)
     return sum(float(diag[f"stop/p_stop_{b}"]) * float(diag[f"stop/steps_{b}"]) for b in buckets) / max(steps, 1.0)
@@ -97,7 +106,12 @@ def test_the_recipe_finds_the_goal_by_recognising_it():
     state, _ = train_dagger(cfg, actor, train_params, state)
     greedy = evaluate_pool(actor, state.variables, loc, eval_params, jax.random.PRNGKey(5), greedy=True)
     success = float(greedy["success"].mean())
+    shuffled = evaluate_pool(actor, state.variables, loc, with_shuffled_goals(eval_params), jax.random.PRNGKey(5),
+                             greedy=True)
+    blind = float(shuffled["success"].mean())  # what walking and stopping gives without the right goal
     diag = stop_probability_by_distance(actor, state, eval_params)
     near, far = pooled(diag, ("lt_0.5m", "0.5_1m")), pooled(diag, ("gt_2m",))
-    assert success >= 0.5, (success, near, far)
-    assert near >= 3 * far, (success, near, far)
+    numbers = {"success": success, "shuffled_goals": blind, "p_stop_near": near, "p_stop_far": far}
+    assert success >= 0.5, numbers
+    assert success >= blind + 0.15, numbers
+    assert near >= 3 * far, numbers
