@@ -1,18 +1,24 @@
-"""End-to-end training throughput of one stage (BC, DAgger or PPO) in env-steps/s, one JSON line per run.
+"""End-to-end training throughput of BC, DAgger or PPO updates in env-steps/s, one JSON line per case.
 
     python -m tools.bench_train --config configs/memonav.yaml --stage ppo --updates 5
-    python -m tools.bench_train --config configs/memonav.yaml --stage bc --replay scan
-    python -m tools.bench_train --config configs/memonav.yaml --stage dagger
+    python -m tools.bench_train --config configs/memonav.yaml --stage bc --replay parallel scan
+    python -m tools.bench_train --config configs/memonav.yaml --stage bc dagger ppo
     python -m tools.bench_train --config configs/quick.yaml --updates 1      # CPU smoke run
 
+Each (stage, replay) pair of --stage × --replay is a case.  The scenes and the episode pool are built
+once; the updates are lowered in turn and compiled at once on host threads, then timed one case after
+the other, so a baseline (`--replay scan`) is measured in the same process as the fast path.
 --replay auto takes the replay the config implies (`acting.replay.replay_mode`), scan forces the
 step-by-step replay, parallel refuses a config where the parallel replay is not exact.  The global
 env count is `<stage>.num_envs × devices` unless --num-envs is given (so per-device work stays fixed
-as devices are added).  `first_update_s` is the first update's wall time, compilation included (`compile_s`, of which
-`lower_s` traces and lowers the update to `stablehlo_lines` lines of StableHLO, a measure of the
-program XLA compiles);
-the update is then timed over --updates calls.  `peak_bytes` is the device's peak memory in use
-(None where the backend keeps no statistics, e.g. CPU).
+as devices are added).  `first_update_s` is what a run of the case alone pays before its first
+update is done: `lower_s` (tracing and lowering to `stablehlo_lines` lines of StableHLO, a measure
+of the program XLA compiles) + `compile_s` (its own compilation) + the first call;
+`compiled_together_ready_s` is when its executable was ready with every case compiling at once.
+The update is then timed over --updates calls.  `update_memory_bytes` is what XLA's memory analysis
+of the compiled update counts (arguments, outputs, temporaries); `peak_bytes` the device's peak
+memory in use over the whole process, every case included (None where the backend keeps no
+statistics, e.g. CPU).
 
 FLOPs: XLA's cost analysis of the whole update counts each loop body once, so
 `xla_cost_tflop_per_update` is a lower bound by orders of magnitude.  `model_gflop_per_env_step`
@@ -24,9 +30,13 @@ gives by the device's dense bf16 peak (H100/H200 SXM: 989 TFLOP/s).
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import dataclasses
 import json
 import sys
 import time
+from collections.abc import Callable
+from typing import Any
 
 from memonav_jax.cli import entry_point, parse_with_overrides, refusing
 from tools import bench_pieces
@@ -40,19 +50,24 @@ PEAK_BF16 = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default="configs/memonav.yaml")
-    p.add_argument("--stage", choices=STAGES, default="ppo", help="the training stage whose update is timed")
-    p.add_argument("--replay", choices=REPLAYS, default="auto", help="the replay that carries the gradients")
+    p.add_argument("--stage", nargs="+", choices=STAGES, default=["ppo"],
+                   help="the training stage(s) whose update is timed; one JSON line per stage and replay")
+    p.add_argument("--replay", nargs="+", choices=REPLAYS, default=["auto"],
+                   help="the replay(s) that carry the gradients, e.g. --replay parallel scan")
     p.add_argument("--devices", type=int, default=1, help="devices of the data mesh (0 = all)")
     p.add_argument("--num-envs", type=int, help="global env count (default: <stage>.num_envs × devices)")
     p.add_argument("--updates", type=int, default=3, help="timed updates")
     p.add_argument("--scenes", type=int, default=16, help="training scenes in the bank")
+    p.add_argument("--pool-size", type=int, default=512,
+                   help="episodes in the pool the envs draw from (the rate does not depend on it; its goal "
+                        "panoramas are rendered at start-up)")
     p.add_argument("--no-flops", action="store_true",
                    help="skip the per-piece FLOP count (it compiles each piece; the rate is measured either way)")
     p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. agent.compute_dtype=bfloat16")
     args = parse_with_overrides(p, argv)
-    for name in ("updates", "scenes"):
+    for name in ("updates", "scenes", "pool_size"):
         if getattr(args, name) < 1:
-            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.num_envs is not None and args.num_envs < 1:
         p.error(f"--num-envs must be >= 1, got {args.num_envs}")
     return args
@@ -128,23 +143,139 @@ def stage_setup(stage: str, actor, cfg, params, key, mesh):
     return update, state, parallel.shard_envs(carry, mesh), steps
 
 
-def configured(args):
-    """The config of the run (stage env count, replay choice) and its mesh; ValueError on bad input."""
+def configured(args, stage: str, replay: str):
+    """The config of one timed case (stage env count, replay choice) and its mesh; ValueError on bad input."""
     from memonav_jax import configlib, parallel
     from memonav_jax.acting.replay import replay_mode
     from memonav_jax.config import load_config
 
     cfg = load_config(args.config, args.overrides)
     mesh = parallel.make_mesh(args.devices)
-    num_envs = args.num_envs or getattr(cfg, args.stage).num_envs * mesh.size
-    replay = "scan" if args.replay == "scan" else "auto"
-    cfg = configlib.apply_overrides(cfg, [f"{args.stage}.num_envs={num_envs}", f"scenes.train_count={args.scenes}",
-                                          f"agent.replay={replay}"])
+    num_envs = args.num_envs or getattr(cfg, stage).num_envs * mesh.size
+    cfg = configlib.apply_overrides(cfg, [f"{stage}.num_envs={num_envs}", f"scenes.train_count={args.scenes}",
+                                          f"agent.replay={'scan' if replay == 'scan' else 'auto'}"])
     parallel.check_divisible(num_envs, mesh)
-    if args.replay == "parallel" and replay_mode(cfg.agent, train=True) != "parallel":
+    if replay == "parallel" and replay_mode(cfg.agent, train=True) != "parallel":
         raise ValueError(f"--replay parallel: this config takes the scan replay (agent.ltm={cfg.agent.ltm!r}, "
                          f"train_forgetting={cfg.agent.train_forgetting}); use --replay auto or scan.")
     return cfg, mesh
+
+
+@dataclasses.dataclass
+class Case:
+    """One timed update: a stage with its replay, its config, and the update's inputs."""
+
+    stage: str
+    cfg: Any
+    mesh: Any
+    actor: Any
+    update: Callable
+    state: Any
+    carry: Any
+    steps: int  # env-steps per update
+
+    @property
+    def name(self) -> str:
+        from memonav_jax.acting.replay import replay_mode
+
+        return f"{self.stage} ({replay_mode(self.cfg.agent, train=True)} replay)"
+
+
+def new_case(stage: str, cfg, mesh, env, params, key) -> Case:
+    """The actor, train state and carry of `stage` under `cfg`, on `mesh`."""
+    from memonav_jax import parallel
+    from memonav_jax.acting.actor import Actor
+
+    actor = Actor(env, cfg.agent, mesh=mesh if mesh.size > 1 else None)
+    update, state, carry, steps = stage_setup(stage, actor, cfg, params, key, mesh)
+    return Case(stage, cfg, mesh, actor, update, parallel.replicate(state, mesh), carry, steps)
+
+
+def update_memory_bytes(compiled) -> int | None:
+    """Device bytes the compiled update needs (arguments + outputs + temporaries - aliased), or None."""
+    stats = compiled.memory_analysis()
+    if stats is None:
+        return None
+    return int(stats.temp_size_in_bytes + stats.argument_size_in_bytes + stats.output_size_in_bytes
+               - stats.alias_size_in_bytes)
+
+
+def lower_and_compile(cases: list[Case], params, begin: float) -> list[dict]:
+    """Lowers each case's update in turn, then compiles them all at once on host threads (XLA
+    compiles outside the GIL), so N cases cost about one compile of wall time, not N.
+
+    -> per case {compiled, lower_s, compile_s (its own compile), stablehlo_lines, ready_s (since
+    lowering began, until its executable was ready)}.
+    """
+    import jax
+
+    t0 = time.perf_counter()
+    built = []
+    for case in cases:
+        t = time.perf_counter()
+        lowered = jax.jit(case.update).lower(params, case.state, case.carry)
+        built.append({"lowered": lowered, "lower_s": time.perf_counter() - t,
+                      "stablehlo_lines": lowered.as_text().count("\n")})
+        progress(f"{case.name}: traced and lowered in {built[-1]['lower_s']:.1f} s "
+                 f"({built[-1]['stablehlo_lines']:,} StableHLO lines)", begin)
+
+    def compile_one(i: int) -> int:
+        t = time.perf_counter()
+        built[i]["compiled"] = built[i].pop("lowered").compile()
+        built[i]["compile_s"] = time.perf_counter() - t
+        built[i]["ready_s"] = time.perf_counter() - t0
+        progress(f"{cases[i].name}: compiled in {built[i]['compile_s']:.1f} s", begin)
+        return i
+
+    progress(f"compiling {len(cases)} update(s) at once", begin)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(cases)) as pool:
+        for future in concurrent.futures.as_completed([pool.submit(compile_one, i) for i in range(len(cases))]):
+            future.result()
+    return built
+
+
+def time_case(case: Case, built: dict, params, updates: int, begin: float) -> dict:
+    """Runs the compiled update once (the first update), then times `updates` more -> a record."""
+    import jax
+
+    compiled = built["compiled"]
+    t0 = time.perf_counter()
+    state, carry, _ = compiled(params, case.state, case.carry)
+    jax.block_until_ready(state.params)
+    first_call_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for i in range(updates):
+        state, carry, _ = compiled(params, state, carry)
+        jax.block_until_ready(state.params)
+        progress(f"{case.name}: timed update {i + 1}/{updates}: {(time.perf_counter() - t0) / (i + 1):.2f} s/update",
+                 begin)
+    seconds = (time.perf_counter() - t0) / updates
+    case.state = state
+    progress(f"{case.name}: {case.steps / seconds:,.0f} env-steps/s", begin)
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    cfg, stage_cfg = case.cfg, getattr(case.cfg, case.stage)
+    from memonav_jax.acting.replay import replay_mode
+
+    return {
+        "stage": case.stage, "replay": replay_mode(cfg.agent, train=True), "device": jax.devices()[0].device_kind,
+        "devices": case.mesh.size, "num_envs": stage_cfg.num_envs, "env_steps_per_update": case.steps,
+        "height": cfg.env.panorama.height, "width": cfg.env.panorama.width, "capacity": cfg.agent.capacity,
+        "variant": cfg.agent.variant, "compute_dtype": cfg.agent.compute_dtype,
+        "seconds_per_update": seconds, "env_steps_per_s": case.steps / seconds, "compile_s": built["compile_s"],
+        "lower_s": built["lower_s"], "stablehlo_lines": built["stablehlo_lines"],
+        "first_update_s": built["lower_s"] + built["compile_s"] + first_call_s,
+        "compiled_together_ready_s": built["ready_s"], "update_memory_bytes": update_memory_bytes(compiled),
+        "xla_cost_tflop_per_update": float(cost.get("flops", 0.0)) / 1e12 if cost else 0.0,
+    }
+
+
+def with_flops(record: dict, model_gflop: float | None, peak: float | None) -> dict:
+    """`record` with the model's GFLOP per env-step, its TFLOP/s and its share of the bf16 peak."""
+    rate = record["env_steps_per_s"]
+    return {**record, "model_gflop_per_env_step": model_gflop,
+            "model_tflop_per_s": model_gflop * rate / 1e3 if model_gflop else None,
+            "bf16_peak_share": model_gflop * 1e9 * rate / (peak * record["devices"]) if peak and model_gflop else None}
 
 
 @entry_point
@@ -153,63 +284,29 @@ def main(argv=None) -> int:
     import jax
 
     from memonav_jax import configlib, parallel, world
-    from memonav_jax.acting.actor import Actor
-    from memonav_jax.acting.replay import replay_mode
 
     begin = time.perf_counter()
     with refusing(configlib.ConfigError, ValueError):
-        cfg, mesh = configured(args)
+        configs = [(stage, *configured(args, stage, replay)) for stage in args.stage for replay in args.replay]
+    cfg, mesh = configs[0][1], configs[0][2]
     env = world.make_env(cfg)
-    actor = Actor(env, cfg.agent, mesh=mesh if mesh.size > 1 else None)
     key = jax.random.PRNGKey(0)
     params = parallel.replicate(world.episode_params(env, world.scene_bank(cfg, "train"), cfg.pool.kind,
-                                                     cfg.pool.size, 0), mesh)
-    update, state, carry, steps = stage_setup(args.stage, actor, cfg, params, key, mesh)
-    state = parallel.replicate(state, mesh)
-    mode = replay_mode(cfg.agent, train=True)
-    progress(f"{args.stage}: scenes, pool and state ready ({steps} env-steps per update, {mode} replay); "
-             "compiling the update", begin)
-    t0 = time.perf_counter()
-    lowered = jax.jit(update).lower(params, state, carry)
-    lower_s = time.perf_counter() - t0
-    stablehlo_lines = lowered.as_text().count("\n")
-    compiled = lowered.compile()
-    compile_s = time.perf_counter() - t0
-    progress(f"traced and lowered in {lower_s:.1f} s ({stablehlo_lines:,} StableHLO lines); "
-             f"compiled in {compile_s:.1f} s; first update", begin)
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", 0.0)) if cost else 0.0
-    state, carry, _ = compiled(params, state, carry)
-    jax.block_until_ready(state.params)
-    first_update_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for i in range(args.updates):
-        state, carry, _ = compiled(params, state, carry)
-        jax.block_until_ready(state.params)
-        progress(f"timed update {i + 1}/{args.updates}: {(time.perf_counter() - t0) / (i + 1):.2f} s/update", begin)
-    seconds = (time.perf_counter() - t0) / args.updates
+                                                     args.pool_size, 0), mesh)
+    cases = [new_case(stage, case_cfg, case_mesh, env, params, key) for stage, case_cfg, case_mesh in configs]
+    for case in cases:
+        progress(f"{case.name}: {case.steps} env-steps per update", begin)
+    progress("scenes, pool and states ready", begin)
+    built = lower_and_compile(cases, params, begin)
+    records = [time_case(case, b, params, args.updates, begin) for case, b in zip(cases, built)]
     memory = peak_bytes()
-    progress(f"{steps / seconds:,.0f} env-steps/s; first update {first_update_s:.1f} s (compile {compile_s:.1f} s)",
-             begin)
-    model_gflop = None if args.no_flops else model_gflop_per_env_step(args.stage, actor, cfg, params, state, key)
-    if model_gflop:
-        progress(f"model FLOPs: {model_gflop:.2f} GFLOP per env-step", begin)
     peak = peak_for(jax.devices()[0])
-    stage_cfg = getattr(cfg, args.stage)
-    record = {
-        "stage": args.stage, "replay": mode, "device": jax.devices()[0].device_kind, "devices": mesh.size,
-        "num_envs": stage_cfg.num_envs, "env_steps_per_update": steps,
-        "height": cfg.env.panorama.height, "width": cfg.env.panorama.width, "capacity": cfg.agent.capacity,
-        "variant": cfg.agent.variant, "compute_dtype": cfg.agent.compute_dtype,
-        "seconds_per_update": seconds, "env_steps_per_s": steps / seconds, "compile_s": compile_s,
-        "lower_s": lower_s, "stablehlo_lines": stablehlo_lines,
-        "first_update_s": first_update_s, "peak_bytes": memory,
-        "xla_cost_tflop_per_update": flops / 1e12, "model_gflop_per_env_step": model_gflop,
-        "model_tflop_per_s": model_gflop * steps / seconds / 1e3 if model_gflop else None,
-        "bf16_peak_share": (model_gflop * 1e9 * steps / seconds / (peak * mesh.size)) if peak and model_gflop else None,
-    }
-    print(json.dumps(record))
+    for case, record in zip(cases, records):
+        model_gflop = None if args.no_flops else model_gflop_per_env_step(case.stage, case.actor, case.cfg, params,
+                                                                          case.state, key)
+        if model_gflop:
+            progress(f"{case.name}: model FLOPs {model_gflop:.2f} GFLOP per env-step", begin)
+        print(json.dumps({**with_flops(record, model_gflop, peak), "peak_bytes": memory}), flush=True)
     return 0
 
 

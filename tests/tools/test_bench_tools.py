@@ -14,11 +14,16 @@ def json_lines(text: str) -> list[dict]:
     return [json.loads(x) for x in text.splitlines()]
 
 
-def _bench(capsys, *args) -> tuple[dict, str]:
-    assert bench_train.main(["--config", "configs/quick.yaml", "--updates", "1", "--scenes", "1", *args, *TINY]) == 0
+def _bench_all(capsys, *args) -> tuple[list[dict], str]:
+    argv = ["--config", "configs/quick.yaml", "--updates", "1", "--scenes", "1", "--pool-size", "16", *args, *TINY]
+    assert bench_train.main(argv) == 0
     out = capsys.readouterr()
-    (record,) = json_lines(out.out)
-    return record, out.err
+    return json_lines(out.out), out.err
+
+
+def _bench(capsys, *args) -> tuple[dict, str]:
+    (record,), err = _bench_all(capsys, *args)
+    return record, err
 
 
 def test_bench_train_reports_one_timed_ppo_run_and_its_progress(capsys):
@@ -27,7 +32,9 @@ def test_bench_train_reports_one_timed_ppo_run_and_its_progress(capsys):
     assert record["env_steps_per_update"] == 4 * 5  # TINY: ppo.num_envs=4, ppo.rollout_len=5
     assert record["env_steps_per_s"] > 0 and record["seconds_per_update"] > 0
     assert "compiled in" in err and "timed update 1/1" in err and "parallel replay" in err
-    assert record["first_update_s"] >= record["compile_s"] > record["lower_s"] > 0  # compile includes lowering
+    assert record["first_update_s"] > record["compile_s"] + record["lower_s"] and record["lower_s"] > 0
+    assert record["compiled_together_ready_s"] >= record["compile_s"]
+    assert record["update_memory_bytes"] > 0
     assert record["stablehlo_lines"] > 1000 and "StableHLO lines" in err
     assert record["peak_bytes"] is None  # the CPU backend keeps no memory statistics
     # the cost analysis of the whole update sees each loop body once; the piece model sees every step
@@ -38,19 +45,17 @@ def test_bench_train_reports_one_timed_ppo_run_and_its_progress(capsys):
 
 
 @pytest.mark.slow
-def test_bench_train_times_a_bc_update_with_the_scan_replay(capsys):
-    record, err = _bench(capsys, "--stage", "bc", "--replay", "scan")
-    assert (record["stage"], record["replay"]) == ("bc", "scan")
-    assert record["env_steps_per_update"] == 4 * 6  # TINY: bc.num_envs=4, bc.clip_len=6
-    assert record["num_envs"] == 4 and record["env_steps_per_s"] > 0 and "scan replay" in err
-
-
-@pytest.mark.slow
-def test_bench_train_times_a_dagger_update(capsys):
-    record, err = _bench(capsys, "--stage", "dagger", "--no-flops")
-    assert (record["stage"], record["replay"]) == ("dagger", "parallel")
-    assert record["env_steps_per_update"] == 4 * 5  # TINY: dagger.num_envs=4, dagger.rollout_len=5
-    assert record["num_envs"] == 4 and record["env_steps_per_s"] > 0 and "timed update 1/1" in err
+def test_bench_train_times_every_case_of_one_process_compiled_together(capsys):
+    records, err = _bench_all(capsys, "--stage", "bc", "dagger", "--replay", "parallel", "scan", "--no-flops")
+    cases = [(r["stage"], r["replay"]) for r in records]
+    assert cases == [("bc", "parallel"), ("bc", "scan"), ("dagger", "parallel"), ("dagger", "scan")]
+    by_case = dict(zip(cases, records))
+    assert by_case["dagger", "scan"]["env_steps_per_update"] == 4 * 5  # TINY: dagger 4 envs × 5 steps
+    assert by_case["bc", "scan"]["env_steps_per_update"] == 4 * 6  # TINY: bc 4 envs × 6 steps
+    # the two replays are different programs, each compiled once
+    assert by_case["bc", "parallel"]["stablehlo_lines"] != by_case["bc", "scan"]["stablehlo_lines"]
+    assert err.count("compiled in") == 4 and "compiling 4 update(s) at once" in err
+    assert all(r["env_steps_per_s"] > 0 and r["model_gflop_per_env_step"] is None for r in records)
 
 
 def test_bc_flop_model_counts_the_expert_render_and_the_rematerialised_replay():
@@ -76,3 +81,6 @@ def test_ppo_flop_model_adds_the_rollout_and_each_epochs_replay():
 def test_bench_train_refuses_bad_input_with_a_message(capsys):
     assert bench_train.main(["--config", "configs/quick.yaml", "ppo.no_such_key=1"]) == 2
     assert "no_such_key" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        bench_train.main(["--config", "configs/quick.yaml", "--pool-size", "0"])
+    assert "--pool-size must be >= 1" in capsys.readouterr().err
