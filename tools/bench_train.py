@@ -17,8 +17,8 @@ of the program XLA compiles) + `compile_s` (its own compilation) + the first cal
 `compiled_together_ready_s` is when its executable was ready with every case compiling at once.
 The update is then timed over --updates calls.  `update_memory_bytes` is what XLA's memory analysis
 of the compiled update counts (arguments, outputs, temporaries); `peak_bytes` the device's peak
-memory in use over the whole process, every case included (None where the backend keeps no
-statistics, e.g. CPU).
+memory in use in the process so far, the cases timed before included (None where the backend keeps
+no statistics, e.g. CPU).  Each line is printed as soon as its case is timed.
 
 FLOPs: XLA's cost analysis of the whole update counts each loop body once, so
 `xla_cost_tflop_per_update` is a lower bound by orders of magnitude.  `model_gflop_per_env_step`
@@ -298,10 +298,10 @@ def main(argv=None) -> int:
         progress(f"{case.name}: {case.steps} env-steps per update", begin)
     progress("scenes, pool and states ready", begin)
     built = lower_and_compile(cases, params, begin)
-    records = [time_case(case, b, params, args.updates, begin) for case, b in zip(cases, built)]
-    memory = peak_bytes()
     peak = peak_for(jax.devices()[0])
-    for case, record in zip(cases, records):
+    for case, case_built in zip(cases, built):  # each line printed once its case is timed
+        record = time_case(case, case_built, params, args.updates, begin)
+        memory = peak_bytes()
         model_gflop = None if args.no_flops else model_gflop_per_env_step(case.stage, case.actor, case.cfg, params,
                                                                           case.state, key)
         if model_gflop:
