@@ -96,8 +96,8 @@ def pooled(diag: dict, buckets: tuple[str, ...]) -> float:
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="issue 17 item 7 not met yet (2-core CPU, 2026-12-15, docs/RESULTS.md): greedy "
-                   "SR 0.19 after DAgger (0.28 after BC), below 0.5; P(STOP) 0.42 within 1 m vs 0.05 beyond 2 m "
-                   "meets 3x; strict: a pass must remove this")
+                   "SR 0.28 after DAgger (0.41 after BC), below 0.5; 0.16 with shuffled goal panoramas; P(STOP) 0.36 "
+                   "within 1 m vs 0.055 beyond 2 m meets 3x; strict: a pass must remove this")
 def test_the_recipe_finds_the_goal_by_recognising_it():
     cfg = recipe_config()
     actor, train_params, eval_params, state, loc = recipe_setup(cfg)
