@@ -18,6 +18,7 @@ from memonav_jax.train.stopping import Interrupted, StopSignals
 
 
 def test_a_signal_before_training_stops_at_once_and_one_during_training_is_a_request():
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)  # SIG_IGN in a background job
     with StopSignals() as signals:
         with pytest.raises(Interrupted) as stop:
             os.kill(os.getpid(), signal.SIGTERM)
@@ -28,7 +29,7 @@ def test_a_signal_before_training_stops_at_once_and_one_during_training_is_a_req
         with pytest.raises(Interrupted) as again:  # a second signal does not wait for the update
             os.kill(os.getpid(), signal.SIGINT)
         assert again.value.exit_code == 130
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before  # restored
 
 
 def test_plan_names_devices_run_dir_and_each_stage_with_env_steps(tmp_path):
