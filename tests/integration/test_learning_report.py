@@ -3,10 +3,24 @@
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
+from memonav_jax.env.navenv import EnvParams
 from tests.integration import learning_report
+from tests.integration.test_learning import with_shuffled_goals
+
+
+def test_shuffled_goals_give_each_episode_the_next_ones_panoramas_and_keep_its_goals():
+    pool = SimpleNamespace(goal_xy=np.arange(3.0))
+    params = EnvParams(bank=None, pool=pool, goal_rgb=np.arange(3)[:, None] * np.ones((3, 2), np.uint8),
+                       goal_depth=np.arange(3.0)[:, None] * np.ones((3, 2)))
+    shuffled = with_shuffled_goals(params)
+    np.testing.assert_array_equal(np.asarray(shuffled.goal_rgb)[:, 0], [2, 0, 1])
+    np.testing.assert_array_equal(np.asarray(shuffled.goal_depth)[:, 0], [2.0, 0.0, 1.0])
+    assert shuffled.pool is pool
 
 
 @pytest.mark.slow  # compiles a BC and a DAgger update and the evaluation: minutes on CPU
@@ -15,7 +29,8 @@ def test_learning_report_measures_both_stages_on_both_pools(capsys):
     assert learning_report.main(argv) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     runs = {(r["stage"], r["pool"], r["policy"]) for r in rows if "pool" in r}
-    assert runs == {(s, p, g) for s in ("bc", "dagger") for p in ("held_out", "training") for g in ("greedy", "sampled")}
+    pools = ("held_out", "training", "held_out_shuffled_goals", "training_shuffled_goals")
+    assert runs == {(s, p, g) for s in ("bc", "dagger") for p in pools for g in ("greedy", "sampled")}
     for r in rows:
         if "pool" in r:
             assert 0.0 <= r["success"] <= 1.0 and 0.0 <= r["ended_by_stop"] <= 1.0 and r["steps"] > 0
