@@ -19,6 +19,7 @@ import sys
 from collections.abc import Callable, Iterator
 from typing import NoReturn
 
+from memonav_jax.compilation import lighter_cpu_codegen
 from memonav_jax.xla_log import quiet_compile_alarms
 
 USAGE_STATUS = 2
@@ -53,12 +54,14 @@ def entry_point(main: Callable[..., int]) -> Callable[..., int]:
     """Decorates ``main(argv=None) -> int``: an `error_exit` inside returns its status.
 
     Before ``main`` runs, XLA's slow-compile alarms are turned into one warning line each
-    (`memonav_jax.xla_log.quiet_compile_alarms`; ``MEMONAV_XLA_ALARMS=1`` keeps XLA's raw log).
+    (`memonav_jax.xla_log.quiet_compile_alarms`; ``MEMONAV_XLA_ALARMS=1`` keeps XLA's raw log), and
+    on a CPU-only host XLA's LLVM backend is set to a lighter level (`compilation.lighter_cpu_codegen`).
     """
 
     @functools.wraps(main)
     def wrapped(*args, **kwargs) -> int:
         quiet_compile_alarms()
+        lighter_cpu_codegen()
         try:
             return main(*args, **kwargs)
         except ErrorExit as exc:

@@ -6,6 +6,10 @@ import tempfile
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
+from memonav_jax.compilation import lighter_cpu_codegen  # noqa: E402
+
+lighter_cpu_codegen()  # before JAX starts its backend: the tests are bound by their compiles
+
 import jax  # noqa: E402
 
 # Tests compile the same small update functions several times (resume, CLI, export): cache them.

@@ -51,10 +51,10 @@ def main(argv=None) -> int:
         cfg = load_config(args.config, args.overrides)
     run_dir = args.run_dir or f"runs/{cfg.agent.variant}-{time.strftime('%Y%m%d-%H%M%S')}"
 
-    from memonav_jax import parallel
+    from memonav_jax import compilation, parallel
     from memonav_jax.train import job
 
-    use_compilation_cache()
+    compilation.use_compilation_cache()
     parallel.initialize_distributed()
     try:
         with refusing(CheckpointError, ConfigError), refusing(job.TrainingDiverged, status=3):
@@ -72,16 +72,6 @@ def main(argv=None) -> int:
         return 0
     print(f"done: {run_dir}")
     return 0
-
-
-def use_compilation_cache() -> None:
-    """Keeps compiled updates in a persistent cache, so a second run (or a resumed one) skips compiling:
-    $JAX_COMPILATION_CACHE_DIR when set, else $MEMONAV_CACHE/jax (default ~/.cache/memonav_jax/jax)."""
-    import jax
-
-    if jax.config.jax_compilation_cache_dir is None:
-        root = os.environ.get("MEMONAV_CACHE") or os.path.join("~", ".cache", "memonav_jax")
-        jax.config.update("jax_compilation_cache_dir", os.path.join(os.path.expanduser(root), "jax"))
 
 
 def interrupted_message(stop, run_dir: str) -> str:
