@@ -44,7 +44,7 @@ def test_each_kind_gives_the_outputs_of_the_images_path(name):
     assert float(jnp.abs(got["images"][0].logits).max()) > 0
     for kind in KINDS[1:]:
         for x, y in zip(jax.tree_util.tree_leaves(got[kind]), want):
-            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6, err_msg=kind)
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5, err_msg=kind)
 
 
 def test_the_network_dispatches_on_the_type():

@@ -2,7 +2,7 @@
 the held-out and the training episodes, greedy and sampled, each also with every episode given another
 episode's goal panoramas (what the goal image is worth), and P(STOP) near vs far from the goal.
 
-    python -m tests.integration.learning_report [--train-episodes N] [--bc-updates N] [--dagger-updates N] [key=value ...] > report.jsonl
+    python -m tests.integration.learning_report [--train-episodes N] [--bc-updates N] [--dagger-updates N] [--pretrain-steps N] [key=value ...] > report.jsonl
 
 One JSON line per (stage, pool, policy) and per stage's P(STOP) pair; progress on stderr.
 """
@@ -53,12 +53,13 @@ def main(argv=None) -> int:
     p.add_argument("--train-episodes", type=int, default=TRAIN_EPISODES)
     p.add_argument("--bc-updates", type=int, default=BC_UPDATES)
     p.add_argument("--dagger-updates", type=int, default=DAGGER_UPDATES)
+    p.add_argument("--pretrain-steps", type=int, default=0, help="contrastive F_loc steps before BC (0: random F_loc)")
     p.add_argument("overrides", nargs="*", help="config overrides on top of the recipe, e.g. dagger.lr=3e-4")
     args = p.parse_args(argv)
     begin = time.perf_counter()
     log = lambda message: print(f"[{time.perf_counter() - begin:7.1f} s] {message}", file=sys.stderr, flush=True)
     cfg = recipe_config(*args.overrides)
-    actor, train_params, eval_params, state, loc = recipe_setup(cfg, args.train_episodes)
+    actor, train_params, eval_params, state, loc = recipe_setup(cfg, args.train_episodes, args.pretrain_steps)
     pools = {"held_out": eval_params, "training": train_params,
              "held_out_shuffled_goals": with_shuffled_goals(eval_params),
              "training_shuffled_goals": with_shuffled_goals(train_params)}
@@ -68,7 +69,7 @@ def main(argv=None) -> int:
     rows += measure("dagger", actor, state, loc, pools)
     for row in rows:
         print(json.dumps({**row, "train_episodes": args.train_episodes, "bc_updates": args.bc_updates,
-                          "dagger_updates": args.dagger_updates, "overrides": args.overrides}))
+                          "dagger_updates": args.dagger_updates, "pretrain_steps": args.pretrain_steps, "overrides": args.overrides}))
     log("done")
     return 0
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import optax
 import pytest
 
 from memonav_jax import world
@@ -13,7 +14,7 @@ from memonav_jax.acting.actor import Actor
 from memonav_jax.env import metrics
 from memonav_jax.env.geodesic import STOP
 from memonav_jax.evaluate.batch import evaluate_pool
-from memonav_jax.train import bc, dagger
+from memonav_jax.train import bc, dagger, pretrain
 from memonav_jax.train import job as job_lib
 from memonav_jax.train.state import new_train_state
 from tests.helpers import tiny_config
@@ -33,17 +34,31 @@ def recipe_config(*overrides: str):
                        "dagger.beta_end=0.25", "dagger.value_coef=0.0", "dagger.noise=false", f"env.max_steps={EVAL_STEPS}", "agent.dropout=0.0", *overrides)
 
 
-def recipe_setup(cfg, train_episodes: int = TRAIN_EPISODES):
-    """(actor, training pool, 32-episode eval pool, BC train state, F_loc variables) of `cfg`."""
+def recipe_setup(cfg, train_episodes: int = TRAIN_EPISODES, pretrain_steps: int = 0):
+    """(actor, training pool, 32-episode eval pool, BC train state, F_loc variables) of `cfg`;
+    F_loc is random, or trained contrastively for `pretrain_steps` steps on the room."""
     env = world.make_env(cfg)
     actor = Actor(env, cfg.agent)
     bank = world.scene_bank(cfg, "train")
     train_params = world.episode_params(env, bank, "1goal_easy", train_episodes, 0)
     eval_params = world.episode_params(env, bank, "1goal_easy", 32, 1)
     variables = job_lib.fresh_policy(cfg, jax.random.PRNGKey(0))
-    loc = job_lib.fresh_loc(actor, cfg, jax.random.PRNGKey(1))
+    loc = pretrained_loc(cfg, actor, bank, job_lib.fresh_loc(actor, cfg, jax.random.PRNGKey(1)), pretrain_steps)
     state = new_train_state(variables, loc, bc.bc_optimizer(cfg.bc), jax.random.PRNGKey(2))
     return actor, train_params, eval_params, state, loc
+
+
+def pretrained_loc(cfg, actor, bank, loc, steps: int):
+    """F_loc variables after `steps` contrastive steps (`train.pretrain`) on `bank`'s views."""
+    if steps == 0:
+        return loc
+    optimizer = optax.adam(cfg.pretrain.lr)
+    state = pretrain.PretrainState(loc, optimizer.init(loc), jnp.int32(0), jax.random.PRNGKey(8))
+    update = jax.jit(lambda s: pretrain.pretrain_update(actor.loc_net, optimizer, cfg.pretrain, cfg.env.panorama,
+                                                        bank, s))
+    for _ in range(steps):
+        state, _ = update(state)
+    return state.variables
 
 
 def train_bc(cfg, actor, params, state, updates: int = BC_UPDATES, log=None):
