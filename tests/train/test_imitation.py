@@ -117,17 +117,15 @@ def test_bc_trains_on_the_rolled_goal_panoramas(setup):
     state = new_train_state(variables, loc, bc.bc_optimizer(cfg.bc), jax.random.PRNGKey(8))
     streams = bc.initial_streams(actor, cfg.bc, params, jax.random.PRNGKey(9))
     on = jax.jit(lambda s, c: bc.bc_update(actor, cfg.bc, params, s, c))(state, streams)[2]["bc/action_ce"]
-    off_cfg = tiny_config("bc.num_envs=4", f"bc.clip_len={T}", "agent.dropout=0.0", "bc.goal_yaw_augment=false").bc
-    off = jax.jit(lambda s, c: bc.bc_update(actor, off_cfg, params, s, c))(state, streams)[2]["bc/action_ce"]
     # by hand: the clip replayed on the goal panoramas rolled with the update's augmentation key
     _, k_aug, k_loss = jax.random.split(state.key, 3)
     _, records, _ = imitation.expert_clip(actor, loc, params, streams, T)
     start = policy.initial_agent_state(cfg.agent, 4)
     st = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, actor.observation(streams)))
-    rolled = imitation.augment_goal_yaw(params, k_aug)
-    _, by_hand = bc.bc_loss(st.params, st, actor, cfg.bc, rolled, start, records, k_loss)
-    np.testing.assert_allclose(on, by_hand["action_ce"], rtol=1e-5)
-    assert abs(float(on) - float(off)) > 1e-7  # the policy is not rotation invariant: the roll matters
+    loss = jax.jit(lambda p: bc.bc_loss(st.params, st, actor, cfg.bc, p, start, records, k_loss)[1]["action_ce"])
+    by_hand, unrolled = loss(imitation.augment_goal_yaw(params, k_aug)), loss(params)
+    np.testing.assert_allclose(on, by_hand, rtol=1e-5)
+    assert abs(float(on) - float(unrolled)) > 1e-7  # the policy is not rotation invariant: the roll matters
 
 
 def test_stop_labels_are_weighted():
