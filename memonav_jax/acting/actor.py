@@ -173,10 +173,9 @@ class Actor:
             obs = obs.replace(goal_loc=self.step_goal_loc(loc_variables, state, goal_loc_table))
         if goal_table is not None:
             obs = obs.with_goal_embedding(goal_table[state.episode.episode, state.episode.goal_index])
-        out, agent_state = policy.agent_step(
-            variables, carry.agent_state, obs, loc, state.info["episode_start"], state.info["goal_changed"],
-            self.cfg, k_net, train=False, forgetting=forgetting,
-        )
+        out, agent_state = self.agent.step({"policy": variables, "loc": loc_variables}, carry.agent_state, obs,
+                                           state.info["episode_start"], state.info["goal_changed"], k_net,
+                                           train=False, forgetting=forgetting, loc=loc)
         if sample_keys is None:
             sampled = jax.random.categorical(k_sample, out.logits)
         else:
