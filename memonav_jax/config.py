@@ -26,6 +26,12 @@ def _positive(section: str, obj, *names: str) -> None:
             raise ValueError(f"{section}.{name} must be positive, got {value}")
 
 
+def _non_negative(section: str, obj, *names: str) -> None:
+    for name in names:
+        if getattr(obj, name) < 0:
+            raise ValueError(f"{section}.{name} must be >= 0, got {getattr(obj, name)}")
+
+
 @dataclasses.dataclass(frozen=True)
 class ScenesConfig:
     """Where scenes come from. `procedural`: generated houses by split; `room`: one walled room
@@ -85,6 +91,24 @@ class PretrainConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class VisPretrainConfig:
+    """F_vis pretraining on the goal's direction before BC (`train/direction.py`; beyond the paper).
+
+    steps: updates, each on `batch` fresh random reachable poses (0 = off); lr: Adam's rate;
+    head_width: the width of the two hidden layers of the head that is dropped afterwards.
+    """
+
+    steps: int = 0
+    batch: int = 256
+    lr: float = 3e-3
+    head_width: int = 64
+
+    def __post_init__(self):
+        _non_negative("vis_pretrain", self, "steps")
+        _positive("vis_pretrain", self, "batch", "lr", "head_width")
+
+
+@dataclasses.dataclass(frozen=True)
 class BCConfig:
     """Behaviour cloning from the shortest-path expert, teacher-forced clips (REFERENCE §10.2).
 
@@ -95,6 +119,7 @@ class BCConfig:
     policy's own P(STOP) (a weighted CE alone learns P(STOP) × stop_weight, renormalised; logit
     adjustment, Menon et al. 2021).  goal_yaw_augment: roll every goal panorama's columns by a
     fresh random shift each update (a free 360° rotation; the policy is not rotation invariant).
+    bearing_coef: weight of the bearing auxiliary loss (needs agent.bearing_head; 0 = off).
     """
 
     updates: int = 2000
@@ -107,9 +132,11 @@ class BCConfig:
     stop_calibrated: bool = False
     random_phase: bool = True
     goal_yaw_augment: bool = True
+    bearing_coef: float = 0.0
 
     def __post_init__(self):
         _positive("bc", self, "stop_weight", "updates", "num_envs", "clip_len", "lr", "max_grad_norm")
+        _non_negative("bc", self, "bearing_coef")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,6 +149,7 @@ class DAggerConfig:
     value_coef, gamma, gae_lambda: the critic is fitted to these rollouts' GAE returns.
     stop_weight, stop_calibrated: as in `BCConfig`.
     goal_yaw_augment: each pool round's goal panoramas rolled by a random column shift per goal.
+    bearing_coef: as in `BCConfig`.
     """
 
     updates: int = 500
@@ -142,10 +170,12 @@ class DAggerConfig:
     noise: bool = True
     goal_yaw_augment: bool = True
     remat: bool = True
+    bearing_coef: float = 0.0
 
     def __post_init__(self):
         configlib.check_choices(self, "dagger")
         _positive("dagger", self, "updates", "num_envs", "rollout_len", "lr", "max_grad_norm", "stop_weight")
+        _non_negative("dagger", self, "bearing_coef")
         for name in ("beta_start", "beta_end"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"dagger.{name} must be a probability in [0, 1], got {getattr(self, name)}")
@@ -247,11 +277,18 @@ class Config:
     pool: PoolConfig = PoolConfig()
     agent: AgentConfig = AgentConfig()
     pretrain: PretrainConfig = PretrainConfig()
+    vis_pretrain: VisPretrainConfig = VisPretrainConfig()
     bc: BCConfig = BCConfig()
     dagger: DAggerConfig = DAggerConfig()
     ppo: PPOConfig = PPOConfig()
     eval: EvalConfig = EvalConfig()
     run: RunConfig = RunConfig()
+
+    def __post_init__(self):
+        for stage in ("bc", "dagger"):
+            if getattr(self, stage).bearing_coef > 0 and not self.agent.bearing_head:
+                raise ValueError(f"{stage}.bearing_coef > 0 trains the bearing head: set agent.bearing_head=true "
+                                 f"(or {stage}.bearing_coef=0)")
 
 
 def load_config(path: str | None = None, overrides: tuple[str, ...] | list[str] = ()) -> Config:

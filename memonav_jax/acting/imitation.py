@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from memonav_jax.acting.actor import Actor, EpisodeStats, RolloutCarry, StepRecord, sum_stats
+from memonav_jax.env import geodesic
 from memonav_jax.env.geodesic import STOP
 from memonav_jax.env.navenv import EnvParams, NavState
 
@@ -125,6 +126,15 @@ def learner_segment(actor: Actor, variables, loc_variables, env_params: EnvParam
 def segment_distance(actor: Actor, env_params: EnvParams, records: StepRecord) -> jnp.ndarray:
     """(T, B) geodesic metres from each recorded pose to its current goal."""
     one = lambda e, g, pose: actor.env.distance(env_params, e, g, pose[:2])
+    return jax.vmap(jax.vmap(one))(records.episode, records.goal_index, records.pose)
+
+
+def segment_bearing(actor: Actor, env_params: EnvParams, records: StepRecord) -> jnp.ndarray:
+    """(T, B) radians: the shortest path's direction from each recorded pose to its current goal,
+    relative to the recorded yaw (`geodesic.best_heading_offset`, the expert's own settings)."""
+    cfg = geodesic.expert_for(actor.env.config.success_distance)
+    fields = env_params.pool.fields
+    one = lambda e, g, pose: geodesic.best_heading_offset(fields[e, g], pose, cfg)
     return jax.vmap(jax.vmap(one))(records.episode, records.goal_index, records.pose)
 
 

@@ -58,6 +58,10 @@ class AgentConfig:
                       (`acting.replay.replay_mode`); "scan": always the step-by-step replay.
     goal_match:       beyond the paper: the policy also gets the F_loc cosine similarity of the
                       current view and of each memory node to the goal (map-based variants only).
+    bearing_head:     beyond the paper, training only: an auxiliary head on the LSTM output that
+                      predicts (cos, sin) of the shortest path's direction relative to the agent's
+                      heading (`geodesic.best_heading_offset`); trained where a stage's
+                      `bearing_coef` > 0, never read by the policy.
     """
 
     variant: Variant = "memonav"
@@ -89,6 +93,7 @@ class AgentConfig:
     compute_dtype: ComputeDtype = "float32"
     replay: ReplayChoice = "auto"
     goal_match: bool = False
+    bearing_head: bool = False
 
     def __post_init__(self):
         configlib.check_choices(self, "agent")

@@ -100,6 +100,7 @@ class PolicyOutput:
     logits (B, A), value (B,), have_been_logit (B,), distance_logit (B,): float32.
     goal_attention: (B, M) goal-decoder attention over the map slots only (0 on padded and
     forgotten slots and for cnnlstm).  ltm_out: (B, D) global-node output (0 without an LTM).
+    bearing: (B, 2) the bearing head's (cos, sin) of the path's direction (0 without the head).
     """
 
     logits: jnp.ndarray
@@ -108,6 +109,7 @@ class PolicyOutput:
     distance_logit: jnp.ndarray
     goal_attention: jnp.ndarray
     ltm_out: jnp.ndarray
+    bearing: jnp.ndarray
 
 
 @struct.dataclass
@@ -212,6 +214,8 @@ class MemoNavNet(nn.Module):
         self.critic = nn.Dense(1, kernel_init=orthogonal, bias_init=nn.initializers.zeros, dtype=dtype)
         self.have_been_head = MLP((dim, 1), dtype=dtype)
         self.distance_head = MLP((dim, 1), dtype=dtype)
+        if cfg.bearing_head:
+            self.bearing_mlp = MLP((dim, 2), dtype=dtype)
 
     def _make_graph(self, dtype):
         cfg = self.cfg
@@ -381,6 +385,7 @@ class MemoNavNet(nn.Module):
             distance_logit=as_f32(self.distance_head(jnp.concatenate([f_cur, f_goal], axis=-1))[:, 0]),
             goal_attention=mapped.goal_attention,
             ltm_out=mapped.ltm_out,
+            bearing=as_f32(self.bearing_mlp(x)) if self.cfg.bearing_head else jnp.zeros((x.shape[0], 2), jnp.float32),
         )
 
 

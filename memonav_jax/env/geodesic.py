@@ -320,6 +320,19 @@ def heading_scores(field, pose, cfg: ExpertConfig = ExpertConfig()) -> jnp.ndarr
     return jnp.where(usable, cost, jnp.inf) + 1e-4 * jnp.abs(_wrap(theta - pose[2]))
 
 
+def best_heading_offset(field, pose, cfg: ExpertConfig = ExpertConfig()) -> jnp.ndarray:
+    """() radians in [-π, π): the expert's best heading (argmin of `heading_scores`) minus the yaw
+    of pose (3,); positive is to the left.  The direction the shortest path leaves in, relative to
+    where the agent faces (the label of the bearing auxiliary task)."""
+    pose = jnp.asarray(pose, jnp.float32)
+    return _heading_offset(jnp.argmin(heading_scores(field, pose, cfg)), pose[2], cfg)
+
+
+def _heading_offset(best, yaw, cfg: ExpertConfig):
+    """Absolute heading index `best` (of cfg.num_headings) minus `yaw`, wrapped to [-π, π)."""
+    return _wrap(best.astype(jnp.float32) * jnp.float32(2 * math.pi / cfg.num_headings) - yaw)
+
+
 def expert_action(field, pose, cfg: ExpertConfig = ExpertConfig()) -> jnp.ndarray:
     """The shortest-path follower's action: () int32 in {0 STOP, 1 forward, 2 left, 3 right}.
 
@@ -338,7 +351,7 @@ def expert_action(field, pose, cfg: ExpertConfig = ExpertConfig()) -> jnp.ndarra
     field = jnp.asarray(field).astype(jnp.float32)
     score = heading_scores(field, pose, cfg)
     best = jnp.argmin(score)
-    offset = _wrap(best.astype(jnp.float32) * jnp.float32(2 * math.pi / cfg.num_headings) - pose[2])
+    offset = _heading_offset(best, pose[2], cfg)
     ahead_cost, ahead_clear = _move_costs(field, pose[:2], pose[2:], cfg)
     aligned = jnp.abs(offset) <= jnp.float32(math.radians(cfg.heading_tolerance_deg))
     cheap = ahead_cost[0] <= score[best] + cfg.forward_slack

@@ -59,13 +59,22 @@ def stop_parts(actor: Actor, env_params: EnvParams, records, logits, stopped) ->
 
 def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig, env_params: EnvParams, start, records, key,
             train: bool = True):
-    """The BC objective of a clip (T, B): weighted CE + aux_coef · (have-been + distance)."""
+    """The BC objective of a clip (T, B): weighted CE + aux_coef · (have-been + distance)
+    + bearing_coef · bearing."""
     variables = {"params": params, "batch_stats": state.batch_stats}
     out = actor.replay(variables, env_params, start, records, key, train=train, loc_variables=state.loc_variables)
     parts = imitation_parts(out, records.action, records, cfg.stop_weight, cfg.stop_calibrated)
     parts.update(stop_parts(actor, env_params, records, out.logits, jnp.argmax(out.logits, -1) == STOP))
     total = parts["action_ce"] + cfg.aux_coef * (parts["have_been"] + parts["distance"])
-    return total, parts
+    return total + bearing_term(parts, actor, env_params, records, out, cfg.bearing_coef), parts
+
+
+def bearing_term(parts: dict, actor: Actor, env_params: EnvParams, records, out, coef: float):
+    """coef · the bearing loss of a segment (T, B), logged in parts["bearing"]; 0 when coef is 0."""
+    if coef == 0:
+        return 0.0
+    parts["bearing"] = losses.bearing_loss(out.bearing, imitation.segment_bearing(actor, env_params, records))
+    return coef * parts["bearing"]
 
 
 def initial_streams(actor: Actor, cfg: BCConfig, env_params: EnvParams, key) -> NavState:

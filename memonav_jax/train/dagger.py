@@ -46,7 +46,7 @@ def dagger_loss(params, state: TrainState, actor: Actor, cfg: DAggerConfig, env_
     parts["value"] = 0.5 * jnp.square(out.value - returns).mean()
     total = (parts["action_ce"] + cfg.value_coef * parts["value"]
              + cfg.aux_coef * (parts["have_been"] + parts["distance"]))
-    return total, parts
+    return total + bc.bearing_term(parts, actor, env_params, segment.records, out, cfg.bearing_coef), parts
 
 
 def dagger_update(actor: Actor, cfg: DAggerConfig, env_params: EnvParams, state: TrainState, carry: RolloutCarry):

@@ -30,7 +30,7 @@ from memonav_jax.agent import policy
 from memonav_jax.checkpoint import Checkpointer, CheckpointError
 from memonav_jax.config import Config
 from memonav_jax.evaluate.batch import evaluate_pool
-from memonav_jax.train import bc, dagger, ppo, pretrain
+from memonav_jax.train import bc, dagger, direction, ppo, pretrain
 from memonav_jax.train.ahead import AheadCompiler
 from memonav_jax.train.logging import RunLogger, progress_bar, short_postfix
 from memonav_jax.train.plan import plan_lines, scene_generation_note
@@ -365,6 +365,7 @@ class StageFunctions:
 
 
 STAGE_KEY_IDS = {"bc": (2, 20), "dagger": (5, 50), "ppo": (3, 4)}  # fold-ins: train-state key, carries' key
+VIS_PRETRAIN_KEY_ID = 60
 
 
 def stage_functions(job: Job, stage: str) -> StageFunctions:
@@ -411,8 +412,10 @@ def run_bc(job: Job, variables, loc_variables):
     """Stage 2: behaviour cloning on expert streams clipped at random phases. Returns the policy variables."""
     cfg = job.cfg
     fns = job.functions("bc")
-    state = new_train_state(variables, loc_variables, fns.optimizer, fns.state_key)
     params0 = job.first_pool("bc")
+    if cfg.vis_pretrain.steps and not job.resume_for("bc"):
+        variables = run_vis_pretrain(job, variables, params0)
+    state = new_train_state(variables, loc_variables, fns.optimizer, fns.state_key)
     streams = fns.new_carry(params0, 0)
     start = 0
     if job.resume_for("bc"):
@@ -433,6 +436,24 @@ def run_bc(job: Job, variables, loc_variables):
 
     return policy_loop(job, "bc", cfg.bc.updates, start, state, step_fn, streams, ("bc/action_ce", "bc/accuracy"),
                        ready_pools={0: params0}, new_carry=fns.new_carry, probe=probe)
+
+
+def run_vis_pretrain(job: Job, variables, env_params):
+    """F_vis pretrained on the goal's direction (`train.direction`) on BC's first pool, before BC's
+    first update; a resumed BC skips it (its checkpoints hold the result), and a BC restarted
+    before its first checkpoint repeats it exactly (same key, same pool)."""
+    vcfg = job.cfg.vis_pretrain
+    bar = progress_bar("vis_pretrain", vcfg.steps, 0)
+
+    def log(step, metrics):
+        bar.update(step - bar.n)
+        bar.set_postfix(short_postfix(metrics, ("vis_pretrain/loss", "vis_pretrain/within_45deg")))
+
+    try:
+        return direction.pretrain_direction(job.actor, vcfg, env_params, variables,
+                                            jax.random.fold_in(job.key, VIS_PRETRAIN_KEY_ID), log=log)
+    finally:
+        bar.close()
 
 
 def run_rollout_stage(job: Job, stage: str, variables, loc_variables, shown: tuple[str, ...]):

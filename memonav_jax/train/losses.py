@@ -61,6 +61,13 @@ def auxiliary_losses(have_been_logit, distance_logit, have_been, target_score, w
     return (bce * weight).sum() / denom, (mse * weight).sum() / denom
 
 
+def bearing_loss(predicted, offset):
+    """Squared error of the bearing head's (cos, sin) predicted (T, B, 2) against the unit vector of
+    the path's direction offset (T, B) radians, summed over the two components, mean over (T, B)."""
+    target = jnp.stack([jnp.cos(offset), jnp.sin(offset)], axis=-1)
+    return jnp.square(predicted - target).sum(-1).mean()
+
+
 def ppo_losses(logits, value, action, old_log_prob, old_value, advantages, returns, clip: float,
                value_clip: float | None = None):
     """The clipped PPO policy and value losses and the entropy, all (T, B) in, scalars out.

@@ -568,3 +568,32 @@ def test_the_paper_configs_leave_goal_match_off(name):
     assert load_config(f"configs/{name}.yaml").agent.goal_match is False
     if name != "cnnlstm":
         assert load_config(f"configs/{name}.yaml", ["agent.goal_match=true"]).agent.goal_match is True
+
+
+# ---- bearing head (beyond the paper, training only) ---------------------------------------------
+
+
+def test_bearing_head_adds_only_its_own_parameters_and_leaves_the_policy_unchanged():
+    paper, bearing = small("memonav"), small("memonav", bearing_head=True)
+    plain, headed = variables_of(paper), variables_of(bearing)
+    assert set(headed["params"]) - set(plain["params"]) == {"bearing_mlp"}
+    state, obs = filled_state(paper, 3), random_obs(5)
+    run = lambda cfg, v: policy.MemoNavNet(cfg).apply(v, obs, state, jnp.zeros(B, bool), forgetting=True,
+                                                      rngs={"ltm": jax.random.PRNGKey(0)})[0]
+    shared = {**headed, "params": {k: v for k, v in headed["params"].items() if k != "bearing_mlp"}}
+    with_head, without = run(bearing, headed), run(paper, shared)
+    np.testing.assert_allclose(with_head.logits, without.logits, rtol=1e-6, atol=1e-7)
+    assert with_head.bearing.shape == (B, 2) and float(jnp.abs(with_head.bearing).max()) > 0
+    np.testing.assert_array_equal(without.bearing, np.zeros((B, 2), np.float32))
+
+
+def test_bearing_coef_needs_the_head_and_is_not_negative():
+    from memonav_jax import configlib
+    from memonav_jax.config import load_config
+
+    with pytest.raises(configlib.ConfigError, match="agent.bearing_head"):
+        load_config("configs/quick.yaml", ["bc.bearing_coef=1.0"])
+    with pytest.raises(configlib.ConfigError, match="dagger.bearing_coef"):
+        load_config("configs/quick.yaml", ["dagger.bearing_coef=-1.0"])
+    cfg = load_config("configs/quick.yaml", ["agent.bearing_head=true", "bc.bearing_coef=1.0"])
+    assert cfg.agent.bearing_head and cfg.bc.bearing_coef == 1.0

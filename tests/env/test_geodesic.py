@@ -190,6 +190,22 @@ def test_expert_stops_turns_and_goes_forward(open_field):
     assert int(expert_jit(open_field, np.array([1.0, 1.0, toward + 0.8], np.float32), cfg)) == RIGHT
 
 
+def test_best_heading_offset_points_at_the_goal_in_an_open_room(open_field):
+    """The bearing label: from (1, 1) the path leaves straight toward the goal (4.5, 4.5), so the
+    offset is that direction minus the yaw (within one heading bin, 5°), and its sign is the side
+    the expert turns to."""
+    cfg = ExpertConfig()
+    toward = math.atan2(4.55 - 1.0, 4.55 - 1.0)
+    offset = jax.jit(geodesic.best_heading_offset, static_argnums=2)
+    for yaw, action in ((toward, FORWARD), (toward - 0.8, LEFT), (toward + 0.8, RIGHT), (toward + 3.0, RIGHT)):
+        got = float(offset(open_field, np.array([1.0, 1.0, yaw], np.float32), cfg))
+        want = (toward - yaw + math.pi) % (2 * math.pi) - math.pi
+        assert abs(got - want) <= math.radians(5.0) + 1e-6, (yaw, got, want)
+        assert int(expert_jit(open_field, np.array([1.0, 1.0, yaw], np.float32), cfg)) == action
+        if action != FORWARD:
+            assert (got > 0) == (action == LEFT)
+
+
 def test_expert_turns_converge_without_oscillating(open_field):
     """At a fixed position, applying the expert's turns reaches FORWARD in at most 19 steps,
     whatever the start yaw, with exact 10° turns and with noisy 11.3° ones."""

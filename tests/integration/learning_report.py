@@ -2,9 +2,12 @@
 the held-out and the training episodes, greedy and sampled, each also with every episode given another
 episode's goal panoramas (what the goal image is worth), and P(STOP) near vs far from the goal.
 
-    python -m tests.integration.learning_report [--train-episodes N] [--bc-updates N] [--dagger-updates N] [--pretrain-steps N] [key=value ...] > report.jsonl
+    python -m tests.integration.learning_report [--train-episodes N] [--bc-updates N] [--dagger-updates N] [--pretrain-steps N] [--train-on-shuffled-goals] [key=value ...] > report.jsonl
 
-One JSON line per (stage, pool, policy) and per stage's P(STOP) pair; progress on stderr.
+One JSON line per (stage, pool, policy), per stage's P(STOP) pair, and BC's imitation accuracy
+(overall and per action, the mean of its last 100 updates); progress on stderr.
+--train-on-shuffled-goals trains on another episode's goal panoramas (labels from the true goals):
+what imitation accuracy the goal image buys.
 """
 
 from __future__ import annotations
@@ -48,28 +51,38 @@ def measure(stage: str, actor, state, loc, pools: dict) -> list[dict]:
     return rows
 
 
+def imitation_row(bc_metrics: dict) -> dict:
+    """BC's imitation accuracy, overall and per expert action, from `train_bc`'s averaged metrics."""
+    names = ["accuracy"] + [k.removeprefix("bc/") for k in sorted(bc_metrics) if k.startswith("bc/acc/")]
+    return {"stage": "bc", "imitation": {name: float(bc_metrics[f"bc/{name}"]) for name in names}}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--train-episodes", type=int, default=TRAIN_EPISODES)
     p.add_argument("--bc-updates", type=int, default=BC_UPDATES)
     p.add_argument("--dagger-updates", type=int, default=DAGGER_UPDATES)
     p.add_argument("--pretrain-steps", type=int, default=0, help="contrastive F_loc steps before BC (0: random F_loc)")
+    p.add_argument("--train-on-shuffled-goals", action="store_true",
+                   help="train on another episode's goal panoramas (the labels still from each episode's goal)")
     p.add_argument("overrides", nargs="*", help="config overrides on top of the recipe, e.g. dagger.lr=3e-4")
     args = p.parse_args(argv)
     begin = time.perf_counter()
     log = lambda message: print(f"[{time.perf_counter() - begin:7.1f} s] {message}", file=sys.stderr, flush=True)
     cfg = recipe_config(*args.overrides)
-    actor, train_params, eval_params, state, loc = recipe_setup(cfg, args.train_episodes, args.pretrain_steps)
+    actor, train_params, eval_params, state, loc = recipe_setup(cfg, args.train_episodes, args.pretrain_steps, log=log)
     pools = {"held_out": eval_params, "training": train_params,
              "held_out_shuffled_goals": with_shuffled_goals(eval_params),
              "training_shuffled_goals": with_shuffled_goals(train_params)}
-    state, _ = train_bc(cfg, actor, train_params, state, args.bc_updates, log=log)
-    rows = measure("bc", actor, state, loc, pools)
-    state, _ = train_dagger(cfg, actor, train_params, state, args.dagger_updates, log=log)
+    trained_on = with_shuffled_goals(train_params) if args.train_on_shuffled_goals else train_params
+    state, bc_metrics = train_bc(cfg, actor, trained_on, state, args.bc_updates, log=log)
+    rows = [imitation_row(bc_metrics)] + measure("bc", actor, state, loc, pools)
+    state, _ = train_dagger(cfg, actor, trained_on, state, args.dagger_updates, log=log)
     rows += measure("dagger", actor, state, loc, pools)
     for row in rows:
         print(json.dumps({**row, "train_episodes": args.train_episodes, "bc_updates": args.bc_updates,
-                          "dagger_updates": args.dagger_updates, "pretrain_steps": args.pretrain_steps, "overrides": args.overrides}))
+                          "dagger_updates": args.dagger_updates, "pretrain_steps": args.pretrain_steps,
+                          "train_on_shuffled_goals": args.train_on_shuffled_goals, "overrides": args.overrides}))
     log("done")
     return 0
 

@@ -14,7 +14,7 @@ from memonav_jax.acting.actor import Actor
 from memonav_jax.env import metrics
 from memonav_jax.env.geodesic import STOP
 from memonav_jax.evaluate.batch import evaluate_pool
-from memonav_jax.train import bc, dagger, pretrain
+from memonav_jax.train import bc, dagger, direction, pretrain
 from memonav_jax.train import job as job_lib
 from memonav_jax.train.state import new_train_state
 from tests.helpers import tiny_config
@@ -24,25 +24,37 @@ TRAIN_EPISODES = 512  # with 64, BC memorises the goals (docs/RESULTS.md)
 EVAL_STEPS = 40
 
 
+# F_vis wide enough to read the goal's direction (base 4 / 16-d cannot: docs/RESULTS.md), pretrained
+# on it, and the bearing head trained with BC
+WIDE_VISION = ("agent.vis_base_width=16", "agent.embed_dim=64", "agent.hidden=64", "agent.ffn=64",
+               "vis_pretrain.steps=1250", "agent.bearing_head=true", "bc.bearing_coef=3.0")
+
+
 def recipe_config(*overrides: str):
     """The trivial-room recipe: tiny nets, 4 m room, random-phase BC (STOP 3×), then DAgger with β
     held at 0.25 or more and no critic term (its loss on unscaled returns undoes the BC policy).
     F_vis has two stages, so an 8×32 panorama leaves a 1×4 map (four stages leave 1×1, a near
     global pool that loses the goal's direction: docs/RESULTS.md)."""
-    return tiny_config("agent.vis_blocks=[1,1]", "bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "bc.stop_weight=3.0",
+    return tiny_config("agent.vis_blocks=[1,1]", *WIDE_VISION, "bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "bc.stop_weight=3.0",
                        "dagger.num_envs=16", "dagger.rollout_len=24", "dagger.lr=3e-4", "dagger.beta_updates=50",
                        "dagger.beta_end=0.25", "dagger.value_coef=0.0", "dagger.noise=false", f"env.max_steps={EVAL_STEPS}", "agent.dropout=0.0", *overrides)
 
 
-def recipe_setup(cfg, train_episodes: int = TRAIN_EPISODES, pretrain_steps: int = 0):
+def recipe_setup(cfg, train_episodes: int = TRAIN_EPISODES, pretrain_steps: int = 0, log=None):
     """(actor, training pool, 32-episode eval pool, BC train state, F_loc variables) of `cfg`;
-    F_loc is random, or trained contrastively for `pretrain_steps` steps on the room."""
+    F_vis pretrained on the goal's direction for cfg.vis_pretrain.steps (`train.direction`); F_loc
+    random, or trained contrastively for `pretrain_steps` steps on the room."""
     env = world.make_env(cfg)
     actor = Actor(env, cfg.agent)
     bank = world.scene_bank(cfg, "train")
     train_params = world.episode_params(env, bank, "1goal_easy", train_episodes, 0)
     eval_params = world.episode_params(env, bank, "1goal_easy", 32, 1)
     variables = job_lib.fresh_policy(cfg, jax.random.PRNGKey(0))
+    if cfg.vis_pretrain.steps:
+        report = log and (lambda step, m: log(f"vis_pretrain {step}: loss {m['vis_pretrain/loss']:.3f}, "
+                                              f"within 45° {m['vis_pretrain/within_45deg']:.2f}"))
+        variables = direction.pretrain_direction(actor, cfg.vis_pretrain, train_params, variables,
+                                                 jax.random.PRNGKey(9), log=report)
     loc = pretrained_loc(cfg, actor, bank, job_lib.fresh_loc(actor, cfg, jax.random.PRNGKey(1)), pretrain_steps)
     state = new_train_state(variables, loc, bc.bc_optimizer(cfg.bc), jax.random.PRNGKey(2))
     return actor, train_params, eval_params, state, loc
@@ -61,15 +73,19 @@ def pretrained_loc(cfg, actor, bank, loc, steps: int):
     return state.variables
 
 
-def train_bc(cfg, actor, params, state, updates: int = BC_UPDATES, log=None):
-    """`updates` BC updates on expert clips of `params`' pool -> (state, last metrics)."""
+def train_bc(cfg, actor, params, state, updates: int = BC_UPDATES, log=None, window: int = 100):
+    """`updates` BC updates on expert clips of `params`' pool -> (state, metrics averaged over the
+    last `window` updates)."""
     streams = bc.initial_streams(actor, cfg.bc, params, jax.random.PRNGKey(3))
     bc_step = jax.jit(lambda s, c: bc.bc_update(actor, cfg.bc, params, s, c))
+    total = None
     for i in range(updates):
         state, streams, metrics = bc_step(state, streams)
+        if i >= updates - window:
+            total = metrics if total is None else jax.tree_util.tree_map(jnp.add, total, metrics)
         if log and (i % 100 == 0 or i == updates - 1):
             log(f"bc {i}: accuracy {float(metrics['bc/accuracy']):.3f}")
-    return state, metrics
+    return state, jax.tree_util.tree_map(lambda x: x / min(window, updates), total)
 
 
 def train_dagger(cfg, actor, params, state, updates: int = DAGGER_UPDATES, log=None):

@@ -101,3 +101,13 @@ def test_stop_weighted_ce_on_adjusted_logits_learns_the_unweighted_probabilities
     inflated = empirical.at[STOP].multiply(w)
     np.testing.assert_allclose(fit(adjust=True), empirical, atol=2e-3)
     np.testing.assert_allclose(fit(adjust=False), inflated / inflated.sum(), atol=2e-3)
+
+
+def test_bearing_loss_is_zero_on_the_path_direction_and_four_opposite_it():
+    offset = jnp.array([[0.0, 1.0], [-2.5, 3.0]])
+    on_path = jnp.stack([jnp.cos(offset), jnp.sin(offset)], axis=-1)
+    assert float(losses.bearing_loss(on_path, offset)) == pytest.approx(0.0, abs=1e-12)
+    assert float(losses.bearing_loss(-on_path, offset)) == pytest.approx(4.0, rel=1e-6)
+    # the squared chord: a prediction 90° off costs 2 on that step
+    quarter = jnp.stack([jnp.cos(offset + jnp.pi / 2), jnp.sin(offset + jnp.pi / 2)], axis=-1)
+    assert float(losses.bearing_loss(quarter, offset)) == pytest.approx(2.0, rel=1e-6)

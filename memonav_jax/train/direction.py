@@ -1,0 +1,133 @@
+"""F_vis pretraining on the goal's direction (beyond the paper, before BC).
+
+The policy's F_vis embeds the current and the goal panorama; a small head reads [e_cur, e_goal]
+and is regressed to (cos, sin) of the shortest path's direction relative to the agent's heading
+(`geodesic.best_heading_offset`), at random reachable poses of random pool episodes, fresh every
+step.  Behaviour cloning alone sees the expert's own states, where the direction is mostly "ahead"
+and the previous action predicts the next: there F_vis learns little of where the goal lies
+(docs/RESULTS.md, "Learning on a trivial scene").  The head is dropped afterwards; only F_vis's
+parameters (and its input statistics) change.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from memonav_jax.acting.actor import Actor
+from memonav_jax.agent import policy
+from memonav_jax.agent.observation import ImageObservation
+from memonav_jax.config import VisPretrainConfig
+from memonav_jax.env import geodesic
+from memonav_jax.env.navenv import EnvParams
+from memonav_jax.env.scenes.scene import GRID_CELL
+from memonav_jax.train import losses
+
+
+class DirectionHead(nn.Module):
+    """[e_cur, e_goal] (B, 2D) -> (B, 2) through two ReLU layers of `width`."""
+
+    width: int
+
+    @nn.compact
+    def __call__(self, x):
+        for _ in range(2):
+            x = nn.relu(nn.Dense(self.width)(x))
+        return nn.Dense(2)(x)
+
+
+@struct.dataclass
+class DirectionState:
+    """The pretraining carry: the policy's variables (F_vis trained), the head's parameters, one
+    optimizer state over both, the step and the key."""
+
+    variables: dict
+    head: dict
+    opt_state: optax.OptState
+    step: jnp.ndarray
+    key: jnp.ndarray
+
+
+def reachable_poses(env_params: EnvParams, episode, key) -> jnp.ndarray:
+    """(n, 3) random poses [x, y, yaw]: for each episode (n,) a uniform cell where its first goal's
+    distance field is finite (reachable), jittered within the cell, and a uniform yaw."""
+    k_cell, k_jitter, k_yaw = jax.random.split(key, 3)
+    fields = env_params.pool.fields[episode, 0]  # (n, G0, G1)
+    n, g0, g1 = fields.shape
+    logits = jnp.where(jnp.isfinite(fields.reshape(n, -1).astype(jnp.float32)), 0.0, -jnp.inf)
+    cell = jax.random.categorical(k_cell, logits)
+    index = jnp.stack([cell // g1, cell % g1], axis=-1).astype(jnp.float32)
+    xy = (index + jax.random.uniform(k_jitter, (n, 2))) * GRID_CELL
+    yaw = jax.random.uniform(k_yaw, (n, 1), minval=-np.pi, maxval=np.pi)
+    return jnp.concatenate([xy, yaw], axis=-1)
+
+
+def sample_views(actor: Actor, env_params: EnvParams, key, batch: int):
+    """`batch` random reachable poses -> (ImageObservation (batch, ...), offset (batch,) radians)."""
+    k_episode, k_pose = jax.random.split(key)
+    episode = jax.random.randint(k_episode, (batch,), 0, env_params.pool.goals.shape[0])
+    pose = reachable_poses(env_params, episode, k_pose)
+    obs = jax.vmap(actor.env.observation_at, in_axes=(None, 0, None, 0, None))(env_params, episode, 0, pose, 0)
+    expert = geodesic.expert_for(actor.env.config.success_distance)
+    offset = jax.vmap(lambda e, p: geodesic.best_heading_offset(env_params.pool.fields[e, 0], p, expert))(
+        episode, pose)
+    return ImageObservation.from_dict(obs), offset
+
+
+def predict(actor: Actor, cfg: VisPretrainConfig, variables: dict, head: dict, obs: ImageObservation):
+    """The head's (cos, sin) (B, 2) from F_vis of obs's current and goal panoramas."""
+    batch = obs.current.rgb.shape[0]
+    both = policy.encode_panoramas(variables, actor.cfg, jnp.concatenate([obs.current.rgb, obs.goal.rgb]),
+                                   jnp.concatenate([obs.current.depth, obs.goal.depth]))
+    return DirectionHead(cfg.head_width).apply(head, jnp.concatenate([both[:batch], both[batch:]], axis=-1))
+
+
+def optimizer(cfg: VisPretrainConfig) -> optax.GradientTransformation:
+    return optax.adam(cfg.lr)
+
+
+def new_state(actor: Actor, cfg: VisPretrainConfig, variables: dict, key) -> DirectionState:
+    """A fresh carry for the policy variables `variables` (a new head, Adam over F_vis + head)."""
+    k_head, key = jax.random.split(key)
+    head = DirectionHead(cfg.head_width).init(k_head, jnp.zeros((1, 2 * actor.cfg.embed_dim), jnp.float32))
+    trained = (variables["params"]["visual_encoder"], head)
+    return DirectionState(variables, head, optimizer(cfg).init(trained), jnp.int32(0), key)
+
+
+def direction_update(actor: Actor, cfg: VisPretrainConfig, env_params: EnvParams, state: DirectionState):
+    """One step on a fresh batch of views -> (state, {"vis_pretrain/loss", "vis_pretrain/within_45deg"})."""
+    key, k_views = jax.random.split(state.key)
+    obs, offset = sample_views(actor, env_params, k_views, cfg.batch)
+    stats = actor.updated_input_stats(state.variables["batch_stats"], obs)
+
+    def loss_of(trained):
+        vis, head = trained
+        variables = {"params": {**state.variables["params"], "visual_encoder": vis}, "batch_stats": stats}
+        pred = predict(actor, cfg, variables, head, obs)
+        return losses.bearing_loss(pred, offset), pred
+
+    trained = (state.variables["params"]["visual_encoder"], state.head)
+    (loss, pred), grads = jax.value_and_grad(loss_of, has_aux=True)(trained)
+    updates, opt_state = optimizer(cfg).update(grads, state.opt_state, trained)
+    vis, head = optax.apply_updates(trained, updates)
+    variables = {"params": {**state.variables["params"], "visual_encoder": vis}, "batch_stats": stats}
+    error = jnp.abs(jnp.angle(jnp.exp(1j * (jnp.arctan2(pred[:, 1], pred[:, 0]) - offset))))
+    metrics = {"vis_pretrain/loss": loss, "vis_pretrain/within_45deg": jnp.mean(error < np.radians(45.0))}
+    return DirectionState(variables, head, opt_state, state.step + 1, key), metrics
+
+
+def pretrain_direction(actor: Actor, cfg: VisPretrainConfig, env_params: EnvParams, variables: dict, key,
+                       log=None) -> dict:
+    """`cfg.steps` direction updates of the policy's F_vis -> the policy variables (head dropped).
+    log(step, metrics) is called every 100 steps and at the last."""
+    state = new_state(actor, cfg, variables, key)
+    update = jax.jit(lambda s: direction_update(actor, cfg, env_params, s))
+    for step in range(1, cfg.steps + 1):
+        state, metrics = update(state)
+        if log is not None and (step % 100 == 0 or step == cfg.steps):
+            log(step, {k: float(v) for k, v in metrics.items()})
+    return state.variables

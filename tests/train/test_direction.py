@@ -1,0 +1,89 @@
+"""F_vis pretraining on the goal's direction (train/direction.py)."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from memonav_jax import world
+from memonav_jax.acting.actor import Actor
+from memonav_jax.env import geodesic
+from memonav_jax.env.scenes.scene import GRID_CELL
+from memonav_jax.train import direction
+from memonav_jax.train import job as job_lib
+from tests.helpers import assert_finite_tree, tiny_config
+
+
+def test_poses_fall_on_cells_where_the_goal_is_reachable():
+    fields = np.full((2, 1, 6, 5), np.inf, np.float32)
+    fields[0, 0, 1, 3] = fields[0, 0, 4, 0] = 1.0  # episode 0: two reachable cells
+    fields[1, 0, 2, 2] = 2.0  # episode 1: one
+    params = SimpleNamespace(pool=SimpleNamespace(fields=jnp.asarray(fields)))
+    episode = jnp.array([0, 1] * 50)
+    pose = np.asarray(direction.reachable_poses(params, episode, jax.random.PRNGKey(0)))
+    cells = np.floor(pose[:, :2] / GRID_CELL).astype(int)
+    assert {tuple(c) for c in cells[0::2]} == {(1, 3), (4, 0)}
+    assert {tuple(c) for c in cells[1::2]} == {(2, 2)}
+    assert np.all(np.abs(pose[:, 2]) <= np.pi)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = tiny_config("vis_pretrain.batch=4", "vis_pretrain.head_width=8")
+    actor = Actor(world.make_env(cfg), cfg.agent)
+    params = world.episode_params(actor.env, world.scene_bank(cfg, "train"), cfg.pool.kind, 8, 0)
+    return cfg, actor, params, job_lib.fresh_policy(cfg, jax.random.PRNGKey(0))
+
+
+def test_the_labels_are_the_paths_direction_at_the_sampled_views(setup):
+    cfg, actor, params, _ = setup
+    key = jax.random.PRNGKey(3)
+    obs, offset = jax.jit(lambda k: direction.sample_views(actor, params, k, 6))(key)
+    assert obs.current.rgb.shape == (6, 8, 32, 3) and obs.goal.rgb.shape == (6, 8, 32, 3)
+    k_episode, k_pose = jax.random.split(key)
+    episode = jax.random.randint(k_episode, (6,), 0, params.pool.goals.shape[0])
+    pose = direction.reachable_poses(params, episode, k_pose)
+    expert = geodesic.expert_for(actor.env.config.success_distance)
+    want = [geodesic.best_heading_offset(params.pool.fields[e, 0], p, expert) for e, p in zip(episode, pose)]
+    np.testing.assert_allclose(offset, want, atol=1e-6)
+    np.testing.assert_array_equal(obs.goal.rgb, params.goal_rgb[episode, 0])
+
+
+def test_an_update_changes_f_vis_and_its_input_statistics_only(setup):
+    cfg, actor, params, variables = setup
+    state = direction.new_state(actor, cfg.vis_pretrain, variables, jax.random.PRNGKey(1))
+    new, metrics = jax.jit(lambda s: direction.direction_update(actor, cfg.vis_pretrain, params, s))(state)
+    assert_finite_tree(new.variables)
+    assert 0.0 <= float(metrics["vis_pretrain/loss"]) <= 4.0 and int(new.step) == 1
+    for collection in ("params", "batch_stats"):
+        before, after = variables[collection], new.variables[collection]
+        changed = {name for name in before
+                   if not all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(before[name]),
+                                                                    jax.tree_util.tree_leaves(after[name])))}
+        assert changed == {"visual_encoder"}, collection
+
+
+@pytest.mark.slow  # compiles a BC update and the direction update
+def test_the_job_pretrains_f_vis_once_before_bc_and_not_on_resume(tmp_path, monkeypatch):
+    calls, real = [], direction.pretrain_direction
+
+    def spy(actor, vcfg, env_params, variables, key, log=None):
+        calls.append(vcfg.steps)
+        out = real(actor, vcfg, env_params, variables, key, log)
+        changed = jax.tree_util.tree_map(lambda a, b: bool(np.any(np.asarray(a) != np.asarray(b))),
+                                         out["params"]["visual_encoder"], variables["params"]["visual_encoder"])
+        assert any(jax.tree_util.tree_leaves(changed))
+        return out
+
+    monkeypatch.setattr(job_lib.direction, "pretrain_direction", spy)
+    cfg = tiny_config("run.stages=[bc]", "bc.updates=2", "run.checkpoint_every=1", "vis_pretrain.steps=2",
+                      "vis_pretrain.batch=4", "vis_pretrain.head_width=8")
+    assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=1) is None
+    assert calls == [2]
+    variables, _ = job_lib.run(cfg, tmp_path, resume=True, tensorboard=False)  # BC resumes from update 1
+    assert calls == [2]
+    assert_finite_tree(variables)
