@@ -70,9 +70,9 @@ def held_out_scores(pred, offset) -> dict:
             "held_side": jnp.mean(jnp.sign(pred[:, 1]) == jnp.sign(jnp.sin(offset)))}
 
 
-def run(cfg, steps: int, batch: int, every: int, lr: float = 3e-3, log=print):
+def run(cfg, steps: int, batch: int, every: int, lr: float = 3e-3, log=print, seed: int = 1):
     """Trains the probe of cfg.agent's F_vis for `steps` steps; calls `log` with a dict every `every`.
-    -> the probe's trained variables (its F_vis under params/batch_stats "VisualEncoder_0")."""
+    `seed` initialises the probe.  -> its trained variables (F_vis under "VisualEncoder_0")."""
     env, bank = world.make_env(cfg), world.scene_bank(cfg, "train")
     train = world.episode_params(env, bank, "1goal_easy", 512, 0)
     held = world.episode_params(env, bank, "1goal_easy", 64, 1)
@@ -80,7 +80,7 @@ def run(cfg, steps: int, batch: int, every: int, lr: float = 3e-3, log=print):
     net = DirectionProbe(cfg.agent.vis_base_width, cfg.agent.embed_dim, tuple(cfg.agent.vis_blocks))
     apply = lambda v, obs: net.apply(v, obs["rgb"], obs["depth"], obs["goal_rgb"], obs["goal_depth"])
     obs, _ = sample_views(env, train, room, jax.random.PRNGKey(0), 2)
-    variables = net.init(jax.random.PRNGKey(1), obs["rgb"], obs["depth"], obs["goal_rgb"], obs["goal_depth"])
+    variables = net.init(jax.random.PRNGKey(seed), obs["rgb"], obs["depth"], obs["goal_rgb"], obs["goal_depth"])
     optimizer = optax.adam(lr)
     opt_state = optimizer.init(variables["params"])
 
@@ -116,10 +116,11 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--every", type=int, default=250)
+    p.add_argument("--seed", type=int, default=1, help="the probe's initialisation")
     p.add_argument("overrides", nargs="*", help="config overrides on top of the recipe, e.g. agent.vis_base_width=16")
     args = p.parse_args(argv)
     cfg = recipe_config(*args.overrides)
-    run(cfg, args.steps, args.batch, args.every, log=lambda row: print(json.dumps(row), flush=True))
+    run(cfg, args.steps, args.batch, args.every, log=lambda row: print(json.dumps(row), flush=True), seed=args.seed)
     return 0
 
 

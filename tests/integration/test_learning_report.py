@@ -26,13 +26,13 @@ def test_shuffled_goals_give_each_episode_the_next_ones_panoramas_and_keep_its_g
 @pytest.mark.slow  # compiles a BC and a DAgger update and the evaluation: minutes on CPU
 def test_learning_report_measures_both_stages_on_both_pools(capsys):
     argv = ["--train-episodes", "4", "--bc-updates", "1", "--dagger-updates", "1", "--train-on-shuffled-goals",
-            "bc.num_envs=4", "dagger.num_envs=4"]
+            "--vis-from-probe", "2", "bc.num_envs=4", "dagger.num_envs=4"]
     assert learning_report.main(argv) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     imitation = [r["imitation"] for r in rows if "imitation" in r]
     assert len(imitation) == 1 and set(imitation[0]) == {"accuracy", "acc/stop", "acc/forward", "acc/left", "acc/right"}
     assert all(0.0 <= v <= 1.0 for v in imitation[0].values())
-    assert all(r["train_on_shuffled_goals"] for r in rows)
+    assert all(r["train_on_shuffled_goals"] and r["vis_from_probe"] == 2 for r in rows)
     rows = [r for r in rows if "imitation" not in r]
     runs = {(r["stage"], r["pool"], r["policy"]) for r in rows if "pool" in r}
     pools = ("held_out", "training", "held_out_shuffled_goals", "training_shuffled_goals")
