@@ -120,6 +120,8 @@ class BCConfig:
     adjustment, Menon et al. 2021).  goal_yaw_augment: roll every goal panorama's columns by a
     fresh random shift each update (a free 360° rotation; the policy is not rotation invariant).
     bearing_coef: weight of the bearing auxiliary loss (needs agent.bearing_head; 0 = off).
+    vis_lr_scale: F_vis's learning rate as a share of lr (0 freezes F_vis, keeping what
+    vis_pretrain taught it; at the full rate BC's first updates erase it: docs/RESULTS.md).
     """
 
     updates: int = 2000
@@ -133,10 +135,11 @@ class BCConfig:
     random_phase: bool = True
     goal_yaw_augment: bool = True
     bearing_coef: float = 0.0
+    vis_lr_scale: float = 1.0
 
     def __post_init__(self):
         _positive("bc", self, "stop_weight", "updates", "num_envs", "clip_len", "lr", "max_grad_norm")
-        _non_negative("bc", self, "bearing_coef")
+        _non_negative("bc", self, "bearing_coef", "vis_lr_scale")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,7 +152,7 @@ class DAggerConfig:
     value_coef, gamma, gae_lambda: the critic is fitted to these rollouts' GAE returns.
     stop_weight, stop_calibrated: as in `BCConfig`.
     goal_yaw_augment: each pool round's goal panoramas rolled by a random column shift per goal.
-    bearing_coef: as in `BCConfig`.
+    bearing_coef, vis_lr_scale: as in `BCConfig`.
     """
 
     updates: int = 500
@@ -171,11 +174,12 @@ class DAggerConfig:
     goal_yaw_augment: bool = True
     remat: bool = True
     bearing_coef: float = 0.0
+    vis_lr_scale: float = 1.0
 
     def __post_init__(self):
         configlib.check_choices(self, "dagger")
         _positive("dagger", self, "updates", "num_envs", "rollout_len", "lr", "max_grad_norm", "stop_weight")
-        _non_negative("dagger", self, "bearing_coef")
+        _non_negative("dagger", self, "bearing_coef", "vis_lr_scale")
         for name in ("beta_start", "beta_end"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"dagger.{name} must be a probability in [0, 1], got {getattr(self, name)}")
@@ -194,6 +198,7 @@ class PPOConfig:
     expert_coef: weight of a CE term against the in-env expert's labels, decayed linearly to 0
     over expert_decay_updates (0 = constant).  goal_yaw_augment: roll every goal panorama's columns
     by a fresh random shift per pool round, as DAgger does (a free 360° rotation).
+    vis_lr_scale: as in `BCConfig`.
     """
 
     updates: int = 1000
@@ -217,9 +222,10 @@ class PPOConfig:
     expert_coef: float = 0.0
     expert_decay_updates: int = 0
     goal_yaw_augment: bool = True
+    vis_lr_scale: float = 1.0
 
     def __post_init__(self):
-        for name in ("value_warmup_updates", "value_clip", "expert_coef", "expert_decay_updates"):
+        for name in ("value_warmup_updates", "value_clip", "expert_coef", "expert_decay_updates", "vis_lr_scale"):
             if getattr(self, name) < 0:
                 raise ValueError(f"ppo.{name} must be >= 0, got {getattr(self, name)}")
         _positive("ppo", self, "updates", "num_envs", "rollout_len", "epochs", "minibatches", "lr", "max_grad_norm")

@@ -261,7 +261,7 @@ class Actor:
         return {**batch_stats, "visual_encoder": encoder_stats}
 
     def replay(self, variables, env_params, start: policy.AgentState, records: StepRecord, key,
-               train: bool = True, remat: bool = True, loc_variables=None):
+               train: bool = True, remat: bool = True, loc_variables=None, train_vis: bool = True):
         """Recomputes the agent's outputs along a stored segment (T, B) from its start state.
 
         F_vis runs outside the recurrence: over the observations re-rendered from the stored poses
@@ -271,8 +271,12 @@ class Actor:
         Where `replay.replay_mode(cfg, train)` is "parallel" the branch before the LSTM runs over
         all steps at once (`replay.parallel_replay`); else one `lax.scan` of the agent step.
         loc_variables: F_loc's variables, needed with agent.goal_match (the goals' F_loc embeddings).
+        train_vis: False stops the gradient at F_vis's embeddings (a frozen F_vis: no backward pass
+        through it is compiled).
         """
         encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
+        if not train_vis:
+            encode = lambda rgb, depth, encode=encode: jax.lax.stop_gradient(encode(rgb, depth))
         frames = self.over_segment(env_params, records, lambda obs: encode(obs.current.rgb, obs.current.depth),
                                    remat=remat)
         obs = EmbeddedObservation(embedding=frames, goal_embedding=self.segment_goals(encode, env_params, records),

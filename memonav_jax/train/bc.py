@@ -28,7 +28,7 @@ from memonav_jax.train.state import TrainState, apply_gradients, clipped_adam
 
 
 def bc_optimizer(cfg: BCConfig) -> optax.GradientTransformation:
-    return clipped_adam(cfg.max_grad_norm, cfg.lr)
+    return clipped_adam(cfg.max_grad_norm, cfg.lr, vis_lr_scale=cfg.vis_lr_scale)
 
 
 def imitation_parts(out, labels, records, stop_weight: float, stop_calibrated: bool = False) -> dict:
@@ -62,7 +62,8 @@ def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig, env_params: 
     """The BC objective of a clip (T, B): weighted CE + aux_coef · (have-been + distance)
     + bearing_coef · bearing."""
     variables = {"params": params, "batch_stats": state.batch_stats}
-    out = actor.replay(variables, env_params, start, records, key, train=train, loc_variables=state.loc_variables)
+    out = actor.replay(variables, env_params, start, records, key, train=train, loc_variables=state.loc_variables,
+                       train_vis=cfg.vis_lr_scale > 0)
     parts = imitation_parts(out, records.action, records, cfg.stop_weight, cfg.stop_calibrated)
     parts.update(stop_parts(actor, env_params, records, out.logits, jnp.argmax(out.logits, -1) == STOP))
     total = parts["action_ce"] + cfg.aux_coef * (parts["have_been"] + parts["distance"])

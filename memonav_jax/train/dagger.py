@@ -26,7 +26,7 @@ from memonav_jax.train.state import TrainState, apply_gradients, clipped_adam
 
 
 def dagger_optimizer(cfg: DAggerConfig) -> optax.GradientTransformation:
-    return clipped_adam(cfg.max_grad_norm, cfg.lr)
+    return clipped_adam(cfg.max_grad_norm, cfg.lr, vis_lr_scale=cfg.vis_lr_scale)
 
 
 def beta_at(cfg: DAggerConfig, update) -> jnp.ndarray:
@@ -40,7 +40,7 @@ def dagger_loss(params, state: TrainState, actor: Actor, cfg: DAggerConfig, env_
     """Weighted CE against the expert labels + aux + value_coef · ½ (V − return)² over (T, B)."""
     variables = {"params": params, "batch_stats": state.batch_stats}
     out = actor.replay(variables, env_params, start, segment.records, key, train=True, remat=cfg.remat,
-                       loc_variables=state.loc_variables)
+                       loc_variables=state.loc_variables, train_vis=cfg.vis_lr_scale > 0)
     parts = bc.imitation_parts(out, segment.expert_action, segment.records, cfg.stop_weight, cfg.stop_calibrated)
     parts.update(bc.stop_parts(actor, env_params, segment.records, out.logits, segment.learner_action == STOP))
     parts["value"] = 0.5 * jnp.square(out.value - returns).mean()

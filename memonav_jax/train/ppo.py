@@ -23,7 +23,7 @@ from memonav_jax.train.state import TrainState, apply_gradients, clipped_adam
 
 
 def ppo_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
-    return clipped_adam(cfg.max_grad_norm, cfg.lr, cfg.adam_eps)
+    return clipped_adam(cfg.max_grad_norm, cfg.lr, cfg.adam_eps, cfg.vis_lr_scale)
 
 
 def ppo_loss(params, state: TrainState, actor: Actor, cfg: PPOConfig, env_params: EnvParams,
@@ -34,7 +34,7 @@ def ppo_loss(params, state: TrainState, actor: Actor, cfg: PPOConfig, env_params
     warmup: () bool, the value loss alone."""
     variables = {"params": params, "batch_stats": state.batch_stats}
     out = actor.replay(variables, env_params, start, records, key, train=True, remat=cfg.remat,
-                       loc_variables=state.loc_variables)
+                       loc_variables=state.loc_variables, train_vis=cfg.vis_lr_scale > 0)
     parts = losses.ppo_losses(out.logits, out.value, records.action, records.log_prob, records.value,
                               advantages, returns, cfg.clip, cfg.value_clip)
     parts.update(bc.stop_parts(actor, env_params, records, out.logits, records.action == STOP))

@@ -38,10 +38,31 @@ def new_train_state(variables: dict, loc_variables: dict, optimizer: optax.Gradi
     )
 
 
-def clipped_adam(max_grad_norm: float, lr: float, eps: float = 1e-8) -> optax.GradientTransformation:
+def clipped_adam(max_grad_norm: float, lr: float, eps: float = 1e-8,
+                 vis_lr_scale: float = 1.0) -> optax.GradientTransformation:
     """Adam after global-norm clipping, over the parameters raveled into one vector: the update
-    compiles to a few large kernels instead of a dozen per parameter array (hundreds of arrays)."""
-    return optax.flatten(optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr, eps=eps)))
+    compiles to a few large kernels instead of a dozen per parameter array (hundreds of arrays).
+
+    vis_lr_scale: F_vis's (params["visual_encoder"]) learning rate as a share of `lr`; 0 freezes
+    it (its gradients are dropped before the clipping, so they take no share of the norm)."""
+    adam = optax.flatten(optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr, eps=eps)))
+    if vis_lr_scale == 1.0:
+        return adam
+    if vis_lr_scale == 0.0:
+        return optax.chain(scale_visual_encoder(0.0), adam)
+    return optax.chain(adam, scale_visual_encoder(vis_lr_scale))
+
+
+def scale_visual_encoder(factor: float) -> optax.GradientTransformation:
+    """Multiplies the updates of params["visual_encoder"] (F_vis) by `factor`, the rest unchanged."""
+
+    def update(updates, state, params=None):
+        if "visual_encoder" not in updates:
+            return updates, state
+        scaled = jax.tree_util.tree_map(lambda u: u * jnp.asarray(factor, u.dtype), updates["visual_encoder"])
+        return {**updates, "visual_encoder": scaled}, state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
 
 
 def apply_gradients(state: TrainState, grads, optimizer: optax.GradientTransformation) -> TrainState:

@@ -3,9 +3,12 @@ goal-yaw augmentation, the imitation pool kind, the expert's STOP radius, PPO's 
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from memonav_jax import world
@@ -81,6 +84,19 @@ def test_beta_one_reproduces_bc_on_the_same_episodes(setup):
     returns = jnp.zeros_like(clip.reward)
     _, dagger_parts = dagger.dagger_loss(state.params, state, actor, cfg.dagger, params, start, segment, returns, key)
     np.testing.assert_allclose(dagger_parts["action_ce"], bc_parts["action_ce"], rtol=1e-5)
+
+
+def test_a_frozen_f_vis_gets_no_gradient_and_the_rest_does(setup):
+    cfg, actor, params, variables, loc = setup
+    carry = actor.initial_carry(params, jax.random.PRNGKey(2), 4)
+    _, clip, _ = jax.jit(lambda s: imitation.expert_clip(actor, loc, params, s, T))(carry.env_state)
+    state = new_train_state(variables, loc, bc.bc_optimizer(cfg.bc), jax.random.PRNGKey(4))
+    start = policy.initial_agent_state(cfg.agent, 4)
+    frozen = dataclasses.replace(cfg.bc, vis_lr_scale=0.0)
+    loss = lambda p: bc.bc_loss(p, state, actor, frozen, params, start, clip, jax.random.PRNGKey(5))[0]
+    grads = jax.jit(jax.grad(loss))(state.params)
+    assert float(optax.global_norm(grads.pop("visual_encoder"))) == 0.0
+    assert float(optax.global_norm(grads)) > 0.0
 
 
 def test_beta_schedule_runs_from_start_to_end():
