@@ -2,7 +2,7 @@
 the held-out and the training episodes, greedy and sampled, each also with every episode given another
 episode's goal panoramas (what the goal image is worth), and P(STOP) near vs far from the goal.
 
-    python -m tests.integration.learning_report [--train-episodes N] [--bc-updates N] [--dagger-updates N] [--pretrain-steps N] [--wide-vision] [--vis-from-probe STEPS [--probe-seed S]] [--train-on-shuffled-goals] [key=value ...] > report.jsonl
+    python -m tests.integration.learning_report [--train-episodes N] [--bc-updates N] [--dagger-updates N] [--pretrain-steps N] [--narrow-vision] [--vis-from-probe STEPS [--probe-seed S]] [--train-on-shuffled-goals] [key=value ...] > report.jsonl
 
 One JSON line per (stage, pool, policy), per stage's P(STOP) pair, and BC's imitation accuracy
 (overall and per action, the mean of its last 100 updates); progress on stderr.
@@ -26,7 +26,7 @@ from tests.integration.test_learning import (
     BC_UPDATES,
     DAGGER_UPDATES,
     TRAIN_EPISODES,
-    WIDE_VISION,
+    NARROW_VISION,
     pooled,
     recipe_config,
     recipe_setup,
@@ -73,8 +73,8 @@ def main(argv=None) -> int:
     p.add_argument("--bc-updates", type=int, default=BC_UPDATES)
     p.add_argument("--dagger-updates", type=int, default=DAGGER_UPDATES)
     p.add_argument("--pretrain-steps", type=int, default=0, help="contrastive F_loc steps before BC (0: random F_loc)")
-    p.add_argument("--wide-vision", action="store_true",
-                   help="the recipe with test_learning.WIDE_VISION: a wider F_vis pretrained on the goal's direction, bearing head")
+    p.add_argument("--narrow-vision", action="store_true",
+                   help="the recipe's earlier F_vis (test_learning.NARROW_VISION): tiny, no direction pretraining, trained by BC")
     p.add_argument("--vis-from-probe", type=int, default=0, metavar="STEPS",
                    help="start BC from the F_vis of a direction probe trained STEPS steps (tests.integration.direction_probe)")
     p.add_argument("--probe-seed", type=int, default=1, help="the direction probe's initialisation")
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     begin = time.perf_counter()
     log = lambda message: print(f"[{time.perf_counter() - begin:7.1f} s] {message}", file=sys.stderr, flush=True)
-    cfg = recipe_config(*(WIDE_VISION if args.wide_vision else ()), *args.overrides)
+    cfg = recipe_config(*(NARROW_VISION if args.narrow_vision else ()), *args.overrides)
     actor, train_params, eval_params, state, loc = recipe_setup(cfg, args.train_episodes, args.pretrain_steps, log=log)
     pools = {"held_out": eval_params, "training": train_params,
              "held_out_shuffled_goals": with_shuffled_goals(eval_params),
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     for row in rows:
         print(json.dumps({**row, "train_episodes": args.train_episodes, "bc_updates": args.bc_updates,
                           "dagger_updates": args.dagger_updates, "pretrain_steps": args.pretrain_steps,
-                          "train_on_shuffled_goals": args.train_on_shuffled_goals, "wide_vision": args.wide_vision,
+                          "train_on_shuffled_goals": args.train_on_shuffled_goals, "narrow_vision": args.narrow_vision,
                           "vis_from_probe": args.vis_from_probe, "probe_seed": args.probe_seed, "overrides": args.overrides}))
     log("done")
     return 0

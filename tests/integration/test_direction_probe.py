@@ -23,7 +23,7 @@ def test_held_out_scores_of_exact_opposite_and_mirrored_predictions():
 
 
 def test_a_short_probe_run_logs_its_scores(capsys):
-    assert direction_probe.main(["--steps", "2", "--batch", "4", "--every", "1"]) == 0
+    assert direction_probe.main(["--steps", "2", "--batch", "4", "--every", "1", "agent.vis_base_width=4"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert [r["step"] for r in rows] == [1, 2]
     for r in rows:

@@ -24,21 +24,27 @@ TRAIN_EPISODES = 512  # with 64, BC memorises the goals (docs/RESULTS.md)
 EVAL_STEPS = 40
 
 
-# An F_vis wide enough to read the goal's direction (base 4 / 16-d does not: docs/RESULTS.md),
-# pretrained on it, with the bearing head trained in BC: a variant measured by learning_report, not
-# the test's recipe (after BC it gives no higher SR than the recipe: docs/RESULTS.md)
-WIDE_VISION = ("agent.vis_base_width=16", "agent.embed_dim=64", "agent.hidden=64", "agent.ffn=64",
-               "vis_pretrain.steps=1250", "agent.bearing_head=true", "bc.bearing_coef=3.0")
+# F_vis wide enough to read the goal's direction (base 4 / 16-d does not: docs/RESULTS.md),
+# pretrained on it (`vis_pretrain`), then frozen through BC and DAgger (trained on by BC, it loses
+# the direction within 50 updates), with the bearing head trained in BC.
+DIRECTION_VISION = ("agent.vis_base_width=16", "agent.embed_dim=64", "agent.hidden=64", "agent.ffn=64",
+                    "vis_pretrain.steps=1250", "agent.bearing_head=true", "bc.bearing_coef=3.0",
+                    "bc.vis_lr_scale=0", "dagger.vis_lr_scale=0")
+# The recipe's F_vis before it: tiny, trained by BC alone (docs/RESULTS.md's earlier rows).
+NARROW_VISION = ("agent.vis_base_width=4", "agent.embed_dim=16", "agent.hidden=16", "agent.ffn=16",
+                 "vis_pretrain.steps=0", "agent.bearing_head=false", "bc.bearing_coef=0",
+                 "bc.vis_lr_scale=1", "dagger.vis_lr_scale=1")
 
 
 def recipe_config(*overrides: str):
-    """The trivial-room recipe: tiny nets, 4 m room, random-phase BC (STOP 3×), then DAgger with β
-    held at 0.25 or more and no critic term (its loss on unscaled returns undoes the BC policy).
-    F_vis has two stages, so an 8×32 panorama leaves a 1×4 map (four stages leave 1×1, a near
-    global pool that loses the goal's direction: docs/RESULTS.md)."""
+    """The trivial-room recipe: tiny nets but F_vis (`DIRECTION_VISION`), 4 m room, random-phase BC
+    (STOP 3×), then DAgger with β held at 0.25 or more and no critic term (its loss on unscaled
+    returns undoes the BC policy).  F_vis has two stages, so an 8×32 panorama leaves a 1×4 map (four
+    stages leave 1×1, a near global pool that loses the goal's direction: docs/RESULTS.md)."""
     return tiny_config("agent.vis_blocks=[1,1]", "bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "bc.stop_weight=3.0",
                        "dagger.num_envs=16", "dagger.rollout_len=24", "dagger.lr=3e-4", "dagger.beta_updates=50",
-                       "dagger.beta_end=0.25", "dagger.value_coef=0.0", "dagger.noise=false", f"env.max_steps={EVAL_STEPS}", "agent.dropout=0.0", *overrides)
+                       "dagger.beta_end=0.25", "dagger.value_coef=0.0", "dagger.noise=false", f"env.max_steps={EVAL_STEPS}",
+                       "agent.dropout=0.0", *DIRECTION_VISION, *overrides)
 
 
 def recipe_setup(cfg, train_episodes: int = TRAIN_EPISODES, pretrain_steps: int = 0, log=None):
@@ -127,10 +133,6 @@ def pooled(diag: dict, buckets: tuple[str, ...]) -> float:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 17 item 7 not met yet (2-core CPU, 2026-12-15, docs/RESULTS.md): greedy "
-                   "SR 0.28 after DAgger (0.41 after BC), below 0.5; 0.16 with shuffled goal panoramas; P(STOP) 0.36 "
-                   "within 1 m vs 0.055 beyond 2 m meets 3x; the recipe's F_vis reads the goal's direction only "
-                   "coarsely (docs/RESULTS.md, direction probe); strict: a pass must remove this")
 def test_the_recipe_finds_the_goal_by_recognising_it():
     cfg = recipe_config()
     actor, train_params, eval_params, state, loc = recipe_setup(cfg)

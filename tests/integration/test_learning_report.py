@@ -26,7 +26,7 @@ def test_shuffled_goals_give_each_episode_the_next_ones_panoramas_and_keep_its_g
 @pytest.mark.slow  # compiles a BC and a DAgger update and the evaluation: minutes on CPU
 def test_learning_report_measures_both_stages_on_both_pools(capsys):
     argv = ["--train-episodes", "4", "--bc-updates", "1", "--dagger-updates", "1", "--train-on-shuffled-goals",
-            "--vis-from-probe", "2", "bc.num_envs=4", "dagger.num_envs=4"]
+            "--vis-from-probe", "2", "--narrow-vision", "bc.num_envs=4", "dagger.num_envs=4"]
     assert learning_report.main(argv) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     imitation = [r["imitation"] for r in rows if "imitation" in r]
