@@ -19,12 +19,21 @@ PARTS = ["bc/expert_segment", "bc/replay_forward", "bc/replay_grad", "bc/update"
          "ppo/policy_segment", "ppo/minibatch_grad", "ppo/update"]
 
 
-def test_every_part_is_timed(capsys):
-    assert bench_parts.main(["--config", "configs/quick.yaml", "--repeats", "1", "--scenes", "1", *TINY]) == 0
+def timed_parts(capsys, *args: str) -> list[str]:
+    assert bench_parts.main(["--config", "configs/quick.yaml", "--repeats", "1", "--scenes", "1", *args, *TINY]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
-    assert [x["part"] for x in lines] == PARTS
     for x in lines:
         assert x["seconds"] > 0 and x["compile_s"] > 0 and x["update_env_steps_per_s"] > 0
+    return [x["part"] for x in lines]
+
+
+def test_every_part_of_a_stage_is_timed(capsys):
+    assert timed_parts(capsys, "--stages", "bc") == [p for p in PARTS if p.startswith("bc/")]
+
+
+@pytest.mark.slow  # compiles both stages' updates and their pieces: minutes on CPU
+def test_every_part_is_timed(capsys):
+    assert timed_parts(capsys) == PARTS
 
 
 def test_env_steps_per_update_are_the_steps_the_segments_record():

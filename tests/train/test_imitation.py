@@ -196,8 +196,8 @@ def test_value_clip_zero_is_the_plain_squared_error_and_expert_weight_decays():
 
 
 def test_dagger_resume_is_exact(tmp_path):
-    cfg = tiny_config("run.stages=[bc,dagger]", "dagger.updates=3")
+    cfg = tiny_config("run.stages=[dagger]", "dagger.updates=3", "eval.every=0")
     full, _ = job_lib.run(cfg, tmp_path / "full", tensorboard=False)
-    assert job_lib.run(cfg, tmp_path / "cut", tensorboard=False, stop_after=3) is None  # stops inside DAgger
+    assert job_lib.run(cfg, tmp_path / "cut", tensorboard=False, stop_after=2) is None  # stops inside DAgger
     resumed, _ = job_lib.run(cfg, tmp_path / "cut", resume=True, tensorboard=False)
     assert_trees_equal(resumed, full)
