@@ -19,7 +19,7 @@ from memonav_jax.train import job as job_lib
 from memonav_jax.train.state import new_train_state
 from tests.helpers import tiny_config
 
-BC_UPDATES, DAGGER_UPDATES = 600, 100
+BC_UPDATES, DAGGER_UPDATES = 300, 50
 TRAIN_EPISODES = 512  # with 64, BC memorises the goals (docs/RESULTS.md)
 EVAL_STEPS = 40
 
@@ -28,7 +28,7 @@ EVAL_STEPS = 40
 # pretrained on it (`vis_pretrain`), then frozen through BC and DAgger (trained on by BC, it loses
 # the direction within 50 updates), with the bearing head trained in BC.
 DIRECTION_VISION = ("agent.vis_base_width=16", "agent.embed_dim=64", "agent.hidden=64", "agent.ffn=64",
-                    "vis_pretrain.steps=1250", "agent.bearing_head=true", "bc.bearing_coef=3.0",
+                    "vis_pretrain.steps=750", "agent.bearing_head=true", "bc.bearing_coef=3.0",
                     "bc.vis_lr_scale=0", "dagger.vis_lr_scale=0")
 # The recipe's F_vis before it: tiny, trained by BC alone (docs/RESULTS.md's earlier rows).
 NARROW_VISION = ("agent.vis_base_width=4", "agent.embed_dim=16", "agent.hidden=16", "agent.ffn=16",
