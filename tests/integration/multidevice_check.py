@@ -47,7 +47,8 @@ def main():
             state = parallel.replicate(new_train_state(variables, loc, make_opt, key), mesh)
             p = parallel.replicate(params, mesh)
             if stage == "bc":
-                new_state, _ = jax.jit(lambda pp, s: bc.bc_update(actor, cfg.bc, pp, s))(p, state)
+                streams = jax.jit(lambda pp: bc.initial_streams(actor, cfg.bc, pp, key))(p)
+                new_state, _, _ = jax.jit(lambda pp, s, st: bc.bc_update(actor, cfg.bc, pp, s, st))(p, state, streams)
             else:
                 carry = parallel.shard_envs(jax.jit(actor.initial_carry, static_argnums=2)(p, key, 8), mesh)
                 new_state, _, _ = jax.jit(lambda pp, s, c: ppo.ppo_update(actor, cfg.ppo, pp, s, c))(p, state, carry)
