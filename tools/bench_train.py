@@ -6,8 +6,8 @@
     python -m tools.bench_train --config configs/quick.yaml --updates 1      # CPU smoke run
 
 Each (stage, replay) pair of --stage × --replay is a case.  The scenes and the episode pool are built
-once; the updates are lowered in turn and compiled at once on host threads, then timed one case after
-the other, so a baseline (`--replay scan`) is measured in the same process as the fast path.
+once; the updates are lowered in turn and compiled at once on host threads (on a CPU backend one after
+another), then timed one case after the other, so a baseline (`--replay scan`) is measured in the same process as the fast path.
 --replay auto takes the replay the config implies (`acting.replay.replay_mode`), scan forces the
 step-by-step replay, parallel refuses a config where the parallel replay is not exact.  The global
 env count is `<stage>.num_envs × devices` unless --num-envs is given (so per-device work stays fixed
@@ -202,7 +202,8 @@ def update_memory_bytes(compiled) -> int | None:
 
 def lower_and_compile(cases: list[Case], params, begin: float) -> list[dict]:
     """Lowers each case's update in turn, then compiles them all at once on host threads (XLA
-    compiles outside the GIL), so N cases cost about one compile of wall time, not N.
+    compiles outside the GIL), so N cases cost about one compile of wall time, not N (on a CPU
+    backend they compile one after another).
 
     -> per case {compiled, lower_s, compile_s (its own compile), stablehlo_lines, ready_s (since
     lowering began, until its executable was ready)}.
@@ -227,8 +228,11 @@ def lower_and_compile(cases: list[Case], params, begin: float) -> list[dict]:
         progress(f"{cases[i].name}: compiled in {built[i]['compile_s']:.1f} s", begin)
         return i
 
-    progress(f"compiling {len(cases)} update(s) at once", begin)
-    with concurrent.futures.ThreadPoolExecutor(max_workers=len(cases)) as pool:
+    # On a CPU backend one compile at a time: XLA's CPU compiler crashed (SIGSEGV) with a compile on one
+    # thread and a persistent-cache write of another executable on a second.
+    workers = 1 if jax.default_backend() == "cpu" else len(cases)
+    progress(f"compiling {len(cases)} update(s) " + ("one after another" if workers == 1 else "at once"), begin)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
         for future in concurrent.futures.as_completed([pool.submit(compile_one, i) for i in range(len(cases))]):
             future.result()
     return built

@@ -413,8 +413,9 @@ def run_bc(job: Job, variables, loc_variables):
     cfg = job.cfg
     fns = job.functions("bc")
     params0 = job.first_pool("bc")
+    pretrained = {}
     if cfg.vis_pretrain.steps and not job.resume_for("bc"):
-        variables = run_vis_pretrain(job, variables, params0)
+        variables, pretrained = run_vis_pretrain(job, variables, params0)
     state = new_train_state(variables, loc_variables, fns.optimizer, fns.state_key)
     streams = fns.new_carry(params0, 0)
     start = 0
@@ -435,25 +436,31 @@ def run_bc(job: Job, variables, loc_variables):
         return s, m, c
 
     return policy_loop(job, "bc", cfg.bc.updates, start, state, step_fn, streams, ("bc/action_ce", "bc/accuracy"),
-                       ready_pools={0: params0}, new_carry=fns.new_carry, probe=probe)
+                       ready_pools={0: params0}, new_carry=fns.new_carry, probe=probe, first_record=pretrained)
 
 
 def run_vis_pretrain(job: Job, variables, env_params):
     """F_vis pretrained on the goal's direction (`train.direction`) on BC's first pool, before BC's
     first update; a resumed BC skips it (its checkpoints hold the result), and a BC restarted
-    before its first checkpoint repeats it exactly (same key, same pool)."""
+    before its first checkpoint repeats it exactly (same key, same pool).
+    -> (policy variables, {"vis_pretrain/loss", "vis_pretrain/within_45deg" of its last step,
+    "vis_pretrain/wall_s"}), the latter for BC's first record in metrics.jsonl."""
     vcfg = job.cfg.vis_pretrain
     bar = progress_bar("vis_pretrain", vcfg.steps, 0)
+    last = {}
 
     def log(step, metrics):
+        last.update(metrics)
         bar.update(step - bar.n)
         bar.set_postfix(short_postfix(metrics, ("vis_pretrain/loss", "vis_pretrain/within_45deg")))
 
+    t0 = time.perf_counter()
     try:
-        return direction.pretrain_direction(job.actor, vcfg, env_params, variables,
-                                            jax.random.fold_in(job.key, VIS_PRETRAIN_KEY_ID), log=log)
+        variables = direction.pretrain_direction(job.actor, vcfg, env_params, variables,
+                                                 jax.random.fold_in(job.key, VIS_PRETRAIN_KEY_ID), log=log)
     finally:
         bar.close()
+    return variables, {**last, "vis_pretrain/wall_s": time.perf_counter() - t0}
 
 
 def run_rollout_stage(job: Job, stage: str, variables, loc_variables, shown: tuple[str, ...]):
@@ -489,17 +496,19 @@ def run_ppo(job: Job, variables, loc_variables):
 
 
 def policy_loop(job: Job, stage: str, total: int, start: int, state: TrainState, step_fn, carry, shown,
-                ready_pools: dict | None = None, new_carry=None, probe=None):
+                ready_pools: dict | None = None, new_carry=None, probe=None, first_record: dict | None = None):
     """The host loop shared by BC, DAgger and PPO: pool refresh, update, log, validate, checkpoint.
     `ready_pools` maps rounds to env params already built (the same as `job.stage_pool` gives).
     new_carry(params, round): the envs' carry restarted on a new round's pool (their episodes
-    index the pool).  probe(params, state, update): extra metrics on validation updates."""
+    index the pool).  probe(params, state, update): extra metrics on validation updates.
+    first_record: metrics of work done before the loop, logged with its first record."""
     cfg = job.cfg
     print(f"{stage}: {replay_mode(cfg.agent, train=True)} replay", file=sys.stderr, flush=True)
     pools = PoolRounds(lambda r: job.stage_pool(stage, r),
                        last_round=(total - 1) // cfg.pool.refresh_every, ready=ready_pools)
     bar = progress_bar(stage, total, start)
     params, pool_round, meter = None, None, Meter(stage, cfg)
+    meter.timings.update(first_record or {})
     try:
         for update in range(start + 1, total + 1):
             job.count_update()

@@ -54,7 +54,7 @@ def test_bench_train_times_every_case_of_one_process_compiled_together(capsys):
     assert by_case["bc", "scan"]["env_steps_per_update"] == 4 * 6  # TINY: bc 4 envs × 6 steps
     # the two replays are different programs, each compiled once
     assert by_case["bc", "parallel"]["stablehlo_lines"] != by_case["bc", "scan"]["stablehlo_lines"]
-    assert err.count("compiled in") == 4 and "compiling 4 update(s) at once" in err
+    assert err.count("compiled in") == 4 and "compiling 4 update(s) one after another" in err  # CPU: serially
     assert all(r["env_steps_per_s"] > 0 and r["model_gflop_per_env_step"] is None for r in records)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from types import SimpleNamespace
 
 import jax
@@ -84,6 +85,9 @@ def test_the_job_pretrains_f_vis_once_before_bc_and_not_on_resume(tmp_path, monk
                       "vis_pretrain.batch=4", "vis_pretrain.head_width=8")
     assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=1) is None
     assert calls == [2]
+    first = json.loads((tmp_path / "metrics.jsonl").read_text().splitlines()[0])  # BC's first record
+    assert first["step"] == 1 and 0.0 <= first["vis_pretrain/within_45deg"] <= 1.0
+    assert first["vis_pretrain/loss"] >= 0.0 and first["vis_pretrain/wall_s"] > 0.0
     variables, _ = job_lib.run(cfg, tmp_path, resume=True, tensorboard=False)  # BC resumes from update 1
     assert calls == [2]
     assert_finite_tree(variables)
