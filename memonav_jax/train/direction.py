@@ -115,19 +115,37 @@ def direction_update(actor: Actor, cfg: VisPretrainConfig, env_params: EnvParams
     updates, opt_state = optimizer(cfg).update(grads, state.opt_state, trained)
     vis, head = optax.apply_updates(trained, updates)
     variables = {"params": {**state.variables["params"], "visual_encoder": vis}, "batch_stats": stats}
-    error = jnp.abs(jnp.angle(jnp.exp(1j * (jnp.arctan2(pred[:, 1], pred[:, 0]) - offset))))
-    metrics = {"vis_pretrain/loss": loss, "vis_pretrain/within_45deg": jnp.mean(error < np.radians(45.0))}
+    metrics = {"vis_pretrain/loss": loss, "vis_pretrain/within_45deg": within_45deg(pred, offset)}
     return DirectionState(variables, head, opt_state, state.step + 1, key), metrics
 
 
+def within_45deg(pred: jnp.ndarray, offset: jnp.ndarray) -> jnp.ndarray:
+    """The share of predictions (B, 2) (cos, sin) within 45° of the true directions offset (B,) radians."""
+    error = jnp.abs(jnp.angle(jnp.exp(1j * (jnp.arctan2(pred[:, 1], pred[:, 0]) - offset))))
+    return jnp.mean(error < np.radians(45.0))
+
+
+def held_out_scores(actor: Actor, cfg: VisPretrainConfig, state: DirectionState, env_params: EnvParams, key):
+    """{"vis_pretrain/val_loss", "vis_pretrain/val_within_45deg"} of the head on `cfg.batch` random
+    views of `env_params`'s episodes (e.g. the val houses'), without an update."""
+    obs, offset = sample_views(actor, env_params, key, cfg.batch)
+    pred = predict(actor, cfg, state.variables, state.head, obs)
+    return {"vis_pretrain/val_loss": losses.bearing_loss(pred, offset),
+            "vis_pretrain/val_within_45deg": within_45deg(pred, offset)}
+
+
 def pretrain_direction(actor: Actor, cfg: VisPretrainConfig, env_params: EnvParams, variables: dict, key,
-                       log=None) -> dict:
+                       log=None, held_out: EnvParams | None = None) -> dict:
     """`cfg.steps` direction updates of the policy's F_vis -> the policy variables (head dropped).
-    log(step, metrics) is called every 100 steps and at the last."""
+    log(step, metrics) is called every 100 steps and at the last, with `held_out_scores` on the
+    episodes of `held_out` (the same views each time) when it is given."""
     state = new_state(actor, cfg, variables, key)
     update = jax.jit(lambda s: direction_update(actor, cfg, env_params, s))
+    score = None if held_out is None else jax.jit(lambda s: held_out_scores(actor, cfg, s, held_out,
+                                                                            jax.random.PRNGKey(0)))
     for step in range(1, cfg.steps + 1):
         state, metrics = update(state)
         if log is not None and (step % 100 == 0 or step == cfg.steps):
+            metrics = {**metrics, **(score(state) if score else {})}
             log(step, {k: float(v) for k, v in metrics.items()})
     return state.variables

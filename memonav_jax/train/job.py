@@ -443,8 +443,9 @@ def run_vis_pretrain(job: Job, variables, env_params):
     """F_vis pretrained on the goal's direction (`train.direction`) on BC's first pool, before BC's
     first update; a resumed BC skips it (its checkpoints hold the result), and a BC restarted
     before its first checkpoint repeats it exactly (same key, same pool).
-    -> (policy variables, {"vis_pretrain/loss", "vis_pretrain/within_45deg" of its last step,
-    "vis_pretrain/wall_s"}), the latter for BC's first record in metrics.jsonl."""
+    -> (policy variables, {"vis_pretrain/loss", "vis_pretrain/within_45deg" of its last step, the
+    same on views of the val pool's episodes ("vis_pretrain/val_…"), "vis_pretrain/wall_s"}), the
+    latter for BC's first record in metrics.jsonl."""
     vcfg = job.cfg.vis_pretrain
     bar = progress_bar("vis_pretrain", vcfg.steps, 0)
     last = {}
@@ -452,12 +453,13 @@ def run_vis_pretrain(job: Job, variables, env_params):
     def log(step, metrics):
         last.update(metrics)
         bar.update(step - bar.n)
-        bar.set_postfix(short_postfix(metrics, ("vis_pretrain/loss", "vis_pretrain/within_45deg")))
+        bar.set_postfix(short_postfix(metrics, ("vis_pretrain/loss", "vis_pretrain/val_within_45deg")))
 
     t0 = time.perf_counter()
     try:
         variables = direction.pretrain_direction(job.actor, vcfg, env_params, variables,
-                                                 jax.random.fold_in(job.key, VIS_PRETRAIN_KEY_ID), log=log)
+                                                 jax.random.fold_in(job.key, VIS_PRETRAIN_KEY_ID), log=log,
+                                                 held_out=job.val_params())
     finally:
         bar.close()
     return variables, {**last, "vis_pretrain/wall_s": time.perf_counter() - t0}

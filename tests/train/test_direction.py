@@ -14,7 +14,7 @@ from memonav_jax import world
 from memonav_jax.acting.actor import Actor
 from memonav_jax.env import geodesic
 from memonav_jax.env.scenes.scene import GRID_CELL
-from memonav_jax.train import direction
+from memonav_jax.train import direction, losses
 from memonav_jax.train import job as job_lib
 from tests.helpers import assert_finite_tree, tiny_config
 
@@ -72,9 +72,9 @@ def test_an_update_changes_f_vis_and_its_input_statistics_only(setup):
 def test_the_job_pretrains_f_vis_once_before_bc_and_not_on_resume(tmp_path, monkeypatch):
     calls, real = [], direction.pretrain_direction
 
-    def spy(actor, vcfg, env_params, variables, key, log=None):
+    def spy(actor, vcfg, env_params, variables, key, log=None, held_out=None):
         calls.append(vcfg.steps)
-        out = real(actor, vcfg, env_params, variables, key, log)
+        out = real(actor, vcfg, env_params, variables, key, log, held_out)
         changed = jax.tree_util.tree_map(lambda a, b: bool(np.any(np.asarray(a) != np.asarray(b))),
                                          out["params"]["visual_encoder"], variables["params"]["visual_encoder"])
         assert any(jax.tree_util.tree_leaves(changed))
@@ -88,6 +88,19 @@ def test_the_job_pretrains_f_vis_once_before_bc_and_not_on_resume(tmp_path, monk
     first = json.loads((tmp_path / "metrics.jsonl").read_text().splitlines()[0])  # BC's first record
     assert first["step"] == 1 and 0.0 <= first["vis_pretrain/within_45deg"] <= 1.0
     assert first["vis_pretrain/loss"] >= 0.0 and first["vis_pretrain/wall_s"] > 0.0
+    assert first["vis_pretrain/val_loss"] >= 0.0 and 0.0 <= first["vis_pretrain/val_within_45deg"] <= 1.0
     variables, _ = job_lib.run(cfg, tmp_path, resume=True, tensorboard=False)  # BC resumes from update 1
     assert calls == [2]
     assert_finite_tree(variables)
+
+
+def test_held_out_scores_are_the_heads_scores_on_the_views_of_the_given_episodes(setup):
+    cfg, actor, params, variables = setup
+    state = direction.new_state(actor, cfg.vis_pretrain, variables, jax.random.PRNGKey(1))
+    key = jax.random.PRNGKey(5)
+    scores = direction.held_out_scores(actor, cfg.vis_pretrain, state, params, key)
+    obs, offset = direction.sample_views(actor, params, key, cfg.vis_pretrain.batch)
+    pred = direction.predict(actor, cfg.vis_pretrain, state.variables, state.head, obs)
+    error = np.degrees(np.abs(np.angle(np.exp(1j * (np.arctan2(pred[:, 1], pred[:, 0]) - offset)))))
+    np.testing.assert_allclose(scores["vis_pretrain/val_within_45deg"], np.mean(error < 45.0))
+    np.testing.assert_allclose(scores["vis_pretrain/val_loss"], float(losses.bearing_loss(pred, offset)), rtol=1e-6)
