@@ -1,0 +1,12 @@
+# The paper-sized MemoNav (configs/memonav.yaml) with the direction recipe (beyond the paper):
+# F_vis pretrained on the goal's direction before BC (1000 steps of 256 random reachable poses,
+# its scores on the val houses logged with BC's first record as vis_pretrain/val_*), then frozen in
+# BC, DAgger and PPO (vis_lr_scale 0: trained at BC's rate the pretraining is erased), and the
+# bearing head as BC's auxiliary loss.  On the trivial room this recipe finds the goal (greedy SR
+# 0.97 held out, docs/RESULTS.md); at this scale it is not yet measured.
+base: memonav.yaml
+vis_pretrain: {steps: 1000, batch: 256}
+agent: {bearing_head: true}
+bc: {bearing_coef: 3.0, vis_lr_scale: 0.0}
+dagger: {vis_lr_scale: 0.0}
+ppo: {vis_lr_scale: 0.0}
