@@ -14,8 +14,8 @@ from memonav_jax import parallel
 ROOT = Path(__file__).resolve().parents[2]
 
 
-# Not marked slow though it takes minutes: CI has one device, and this is the only check of the
-# sharded updates and evaluation (a signature change once broke it unnoticed while it was left out).
+@pytest.mark.slow
+@pytest.mark.ci  # the only check of the sharded updates and evaluation (CI has one device)
 def test_four_devices_equal_one():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
                JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir or "")

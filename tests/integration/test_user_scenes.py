@@ -15,7 +15,7 @@ from memonav_jax.train.__main__ import main as train_main
 from tests.helpers import TINY
 from tools.make_episodes import main as make_episodes_main
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.ci]  # user MJCF scenes end to end
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 NUM_BOXES = 16
