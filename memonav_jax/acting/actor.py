@@ -245,7 +245,7 @@ class Actor:
         one_step = lambda rec: fn(render(rec))
         steps, batch = records.action.shape
         return jax.lax.map(jax.checkpoint(one_step) if remat else one_step, records,
-                           batch_size=max(1, min(steps, PANORAMAS_PER_BATCH // batch)))
+                           batch_size=replay_lib.chunk_steps(steps, batch, PANORAMAS_PER_BATCH))
 
     def updated_input_stats(self, batch_stats: dict, obs: ImageObservation) -> dict:
         """F_vis's running input statistics merged with a batch of observations (current + goal).

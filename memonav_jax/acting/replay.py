@@ -93,9 +93,15 @@ def _check_goal_locs(cfg: AgentConfig, goal_loc, loc_shape) -> None:
                          f"F_loc embeddings of each step's goal, got {got}.")
 
 
-def chunk_steps(steps: int, batch: int) -> int:
-    """Time steps per chunk of the batched branch: ≈ STEPS_PER_CHUNK env-steps, at least 1."""
-    return max(1, min(steps, STEPS_PER_CHUNK // batch))
+def chunk_steps(steps: int, batch: int, per_chunk: int | None = None) -> int:
+    """Time steps per chunk of a `lax.map` over a (steps, batch) segment: the largest divisor of
+    `steps` whose chunk holds at most `per_chunk` (default `STEPS_PER_CHUNK`) env-steps, at least 1.
+
+    A divisor, because `lax.map(..., batch_size=n)` traces its body a second time for the
+    remainder when n does not divide the length: a second copy of the whole branch to compile.
+    """
+    target = max(1, min(steps, (STEPS_PER_CHUNK if per_chunk is None else per_chunk) // batch))
+    return next(n for n in range(target, 0, -1) if steps % n == 0)
 
 
 def map_branch(cfg, variables, start, records, frames, goals, keys, train, remat, goal_locs=None) -> MapFeatures:

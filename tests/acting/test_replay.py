@@ -184,3 +184,31 @@ def test_frame_windows_are_the_shifted_stack():
         stack = jnp.where(starts[t][:, None, None], 0.0, stack)
         stack = jnp.concatenate([stack[:, 1:], projected[t][:, None]], axis=1)
         np.testing.assert_array_equal(windows[t], stack)
+
+
+def test_chunk_steps_is_the_largest_divisor_within_the_chunk():
+    for steps in range(1, 130):
+        for batch in (1, 3, 4, 256):
+            n = replay.chunk_steps(steps, batch, per_chunk=2048)
+            assert steps % n == 0 and (n == 1 or n * batch <= 2048)
+            assert not any(steps % m == 0 and m * batch <= 2048 for m in range(n + 1, steps + 1))
+    assert replay.chunk_steps(100, 256, per_chunk=2048) == 5  # not 8, which leaves a remainder of 4
+
+
+def test_a_chunked_map_branch_is_traced_once_and_equals_one_chunk(monkeypatch):
+    cfg = PARALLEL_CONFIGS["memonav"]
+    key = jax.random.PRNGKey(7)
+    variables = jax.jit(policy.init_params, static_argnums=(0, 2))(cfg, jax.random.PRNGKey(0), (8, 32))
+    start = policy.initial_agent_state(cfg, ENVS)
+    records = _records(jax.random.fold_in(key, 3), STEPS, cfg.embed_dim, first_is_start=True)
+    obs = _embeddings(jax.random.fold_in(key, 4), STEPS, cfg.embed_dim)
+    run = lambda: jax.jit(lambda: replay.parallel_replay(cfg, variables, start, records, obs, key, True, False))()
+    whole = run()
+    traced = []
+    map_features = replay.MemoNavNet.map_features
+    monkeypatch.setattr(replay.MemoNavNet, "map_features", lambda *a, **k: traced.append(1) or map_features(*a, **k))
+    monkeypatch.setattr(replay, "STEPS_PER_CHUNK", 3 * ENVS)  # chunks of 2 steps: 3 would leave a remainder
+    chunked = run()
+    assert len(traced) == 1
+    for field in ("logits", "value", "goal_attention"):
+        np.testing.assert_allclose(getattr(chunked, field), getattr(whole, field), rtol=1e-5, atol=1e-6)
