@@ -63,6 +63,9 @@ def parse_args(argv):
                         "panoramas are rendered at start-up)")
     p.add_argument("--no-flops", action="store_true",
                    help="skip the per-piece FLOP count (it compiles each piece; the rate is measured either way)")
+    p.add_argument("--lower-only", action="store_true",
+                   help="only trace and lower each case and print its StableHLO line count (the size of the "
+                        "program XLA would compile); no compile, no timing")
     p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. agent.compute_dtype=bfloat16")
     args = parse_with_overrides(p, argv)
     for name in ("updates", "scenes", "pool_size"):
@@ -200,6 +203,21 @@ def update_memory_bytes(compiled) -> int | None:
                - stats.alias_size_in_bytes)
 
 
+def lower_cases(cases: list[Case], params, begin: float) -> list[dict]:
+    """Traces and lowers each case's update in turn -> per case {lowered, lower_s, stablehlo_lines}."""
+    import jax
+
+    built = []
+    for case in cases:
+        t = time.perf_counter()
+        lowered = jax.jit(case.update).lower(params, case.state, case.carry)
+        built.append({"lowered": lowered, "lower_s": time.perf_counter() - t,
+                      "stablehlo_lines": lowered.as_text().count("\n")})
+        progress(f"{case.name}: traced and lowered in {built[-1]['lower_s']:.1f} s "
+                 f"({built[-1]['stablehlo_lines']:,} StableHLO lines)", begin)
+    return built
+
+
 def lower_and_compile(cases: list[Case], params, begin: float) -> list[dict]:
     """Lowers each case's update in turn, then compiles them all at once on host threads (XLA
     compiles outside the GIL), so N cases cost about one compile of wall time, not N (on a CPU
@@ -211,14 +229,7 @@ def lower_and_compile(cases: list[Case], params, begin: float) -> list[dict]:
     import jax
 
     t0 = time.perf_counter()
-    built = []
-    for case in cases:
-        t = time.perf_counter()
-        lowered = jax.jit(case.update).lower(params, case.state, case.carry)
-        built.append({"lowered": lowered, "lower_s": time.perf_counter() - t,
-                      "stablehlo_lines": lowered.as_text().count("\n")})
-        progress(f"{case.name}: traced and lowered in {built[-1]['lower_s']:.1f} s "
-                 f"({built[-1]['stablehlo_lines']:,} StableHLO lines)", begin)
+    built = lower_cases(cases, params, begin)
 
     def compile_one(i: int) -> int:
         t = time.perf_counter()
@@ -288,6 +299,7 @@ def main(argv=None) -> int:
     import jax
 
     from memonav_jax import configlib, parallel, world
+    from memonav_jax.acting.replay import replay_mode
 
     begin = time.perf_counter()
     with refusing(configlib.ConfigError, ValueError):
@@ -301,6 +313,13 @@ def main(argv=None) -> int:
     for case in cases:
         progress(f"{case.name}: {case.steps} env-steps per update", begin)
     progress("scenes, pool and states ready", begin)
+    if args.lower_only:
+        for case, case_built in zip(cases, lower_cases(cases, params, begin)):
+            print(json.dumps({"stage": case.stage, "replay": replay_mode(case.cfg.agent, train=True),
+                              "num_envs": getattr(case.cfg, case.stage).num_envs, "env_steps_per_update": case.steps,
+                              "lower_s": case_built["lower_s"], "stablehlo_lines": case_built["stablehlo_lines"]}),
+                  flush=True)
+        return 0
     built = lower_and_compile(cases, params, begin)
     peak = peak_for(jax.devices()[0])
     for case, case_built in zip(cases, built):  # each line printed once its case is timed

@@ -84,3 +84,10 @@ def test_bench_train_refuses_bad_input_with_a_message(capsys):
     with pytest.raises(SystemExit):
         bench_train.main(["--config", "configs/quick.yaml", "--pool-size", "0"])
     assert "--pool-size must be >= 1" in capsys.readouterr().err
+
+
+def test_lower_only_sizes_each_program_without_compiling_it(capsys):
+    records, err = _bench_all(capsys, "--stage", "bc", "ppo", "--lower-only")
+    assert [r["stage"] for r in records] == ["bc", "ppo"]
+    assert all(r["stablehlo_lines"] > 1000 and r["lower_s"] > 0 for r in records)
+    assert "compil" not in err and "env-steps/s" not in err
