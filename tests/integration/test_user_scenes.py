@@ -18,6 +18,13 @@ from tools.make_episodes import main as make_episodes_main
 pytestmark = [pytest.mark.slow, pytest.mark.ci]  # user MJCF scenes end to end
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
+# The fixture's run is bound by its compiles (each program a minute on 2 cores), so it trains as
+# little as still makes a policy checkpoint on the MJCF scenes: one BC update (the expert's streams
+# and the imitation pool on those scenes, checkpointed; the evaluate tests act the policy in them),
+# no validation during training (a probe and an episode loop compiled for it alone), and an F_vis,
+# GATv2 and LSTM of one block / layer each (a smaller update program, the same code paths).
+SMALLEST_TRAINING = ["run.stages=[bc]", "bc.updates=1", "eval.every=0",
+                     "agent.vis_blocks=[1]", "agent.graph_layers=1", "agent.lstm_layers=1"]
 NUM_BOXES = 16
 ROOM = """<mujoco><worldbody>
   <geom type="plane" size="4 4 0.1" pos="2 2 0"/>
@@ -49,7 +56,7 @@ def user_run(tmp_path_factory):
                                    "--num-boxes", str(NUM_BOXES), "--out", str(episodes_file)]) == 0
         run = root / "run"
         assert train_main(["--config", str(ROOT / "configs" / "quick.yaml"), "--run-dir", str(run), "--no-tensorboard",
-                           *TINY, "run.stages=[bc, ppo]", "scenes.source=mjcf", f"scenes.paths=[{scenes_dir}]",
+                           *TINY, *SMALLEST_TRAINING, "scenes.source=mjcf", f"scenes.paths=[{scenes_dir}]",
                            f"scenes.num_boxes={NUM_BOXES}"]) == 0
     return run, episodes_file
 
