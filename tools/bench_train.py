@@ -22,7 +22,8 @@ no statistics, e.g. CPU).  Each line is printed as soon as its case is timed.
 
 FLOPs: XLA's cost analysis of the whole update counts each loop body once, so
 `xla_cost_tflop_per_update` is a lower bound by orders of magnitude.  `model_gflop_per_env_step`
-adds up the cost analysis of each piece of an env-step compiled alone (`bench_pieces`); it counts
+adds up the cost analysis of each piece of an env-step compiled alone (`bench_pieces`) by the host's CPU
+backend, before the updates compile; it counts
 the model's arithmetic, the same for either replay.  `bf16_peak_share` divides the FLOP/s that
 gives by the device's dense bf16 peak (H100/H200 SXM: 989 TFLOP/s).
 """
@@ -86,10 +87,27 @@ def peak_for(device) -> float | None:
 
 
 def piece_gflop(actor, cfg, env_params, variables, loc_variables, key, batch: int = 8) -> dict[str, float]:
-    """GFLOP per item of each piece of an env-step at `cfg`'s sizes, compiled alone on `batch` items."""
-    pieces = bench_pieces.pieces(actor, cfg, env_params, variables, loc_variables, key, batch, batch)
-    return {name: bench_pieces.cost_per_item(fn, fn_args, items)["gflop_per_item"]
-            for name, (fn, fn_args, items) in pieces.items()}
+    """GFLOP per item of each piece of an env-step at `cfg`'s sizes, compiled alone on `batch` items
+    by the host's CPU backend where JAX has one: the count of docs/PERFORMANCE.md's per-piece table,
+    in seconds where an accelerator compiles each piece for minutes."""
+    import jax
+
+    device = host_cpu() or jax.devices()[0]
+    with jax.default_device(device):
+        env_params, variables, loc_variables, key = jax.device_put((env_params, variables, loc_variables, key), device)
+        pieces = bench_pieces.pieces(actor, cfg, env_params, variables, loc_variables, key, batch, batch)
+        return {name: bench_pieces.cost_per_item(fn, fn_args, items)["gflop_per_item"]
+                for name, (fn, fn_args, items) in pieces.items()}
+
+
+def host_cpu():
+    """The first CPU device, or None where JAX started no CPU backend (e.g. JAX_PLATFORMS=cuda)."""
+    import jax
+
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return None
 
 
 def bc_gflop_per_env_step(gflop: dict[str, float]) -> float:
@@ -320,16 +338,17 @@ def main(argv=None) -> int:
                               "lower_s": case_built["lower_s"], "stablehlo_lines": case_built["stablehlo_lines"]}),
                   flush=True)
         return 0
-    built = lower_and_compile(cases, params, begin)
-    peak = peak_for(jax.devices()[0])
-    for case, case_built in zip(cases, built):  # each line printed once its case is timed
-        record = time_case(case, case_built, params, args.updates, begin)
-        memory = peak_bytes()
-        model_gflop = None if args.no_flops else model_gflop_per_env_step(case.stage, case.actor, case.cfg, params,
-                                                                          case.state, key)
+    # counted before the updates compile, so that a run cut short of its FLOP count loses no timing
+    model_gflops = [None if args.no_flops else model_gflop_per_env_step(case.stage, case.actor, case.cfg, params,
+                                                                        case.state, key) for case in cases]
+    for case, model_gflop in zip(cases, model_gflops):
         if model_gflop:
             progress(f"{case.name}: model FLOPs {model_gflop:.2f} GFLOP per env-step", begin)
-        print(json.dumps({**with_flops(record, model_gflop, peak), "peak_bytes": memory}), flush=True)
+    built = lower_and_compile(cases, params, begin)
+    peak = peak_for(jax.devices()[0])
+    for case, case_built, model_gflop in zip(cases, built, model_gflops):  # each line printed once its case is timed
+        record = time_case(case, case_built, params, args.updates, begin)
+        print(json.dumps({**with_flops(record, model_gflop, peak), "peak_bytes": peak_bytes()}), flush=True)
     return 0
 
 

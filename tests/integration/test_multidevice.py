@@ -17,7 +17,8 @@ ROOT = Path(__file__).resolve().parents[2]
 @pytest.mark.slow
 @pytest.mark.ci  # the only check of the sharded updates and evaluation (CI has one device)
 def test_four_devices_equal_one():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip()  # + the tests' level
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu",
                JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir or "")
     out = subprocess.run([sys.executable, "-m", "tests.integration.multidevice_check"], cwd=ROOT, env=env,
                          capture_output=True, text=True, timeout=900)

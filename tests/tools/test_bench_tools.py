@@ -41,6 +41,8 @@ def test_bench_train_reports_one_timed_ppo_run_and_its_progress(capsys):
     steps_per_update = record["env_steps_per_update"]
     assert record["model_gflop_per_env_step"] * 1e9 > record["xla_cost_tflop_per_update"] * 1e12 / steps_per_update
     assert record["model_tflop_per_s"] > 0
+    # counted before the update compiles: a run cut short while compiling keeps its FLOP count in the log
+    assert err.index("model FLOPs") < err.index("compiled in")
     assert record["bf16_peak_share"] is None  # no bf16 peak is known for a CPU
 
 
