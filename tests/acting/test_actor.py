@@ -36,6 +36,8 @@ def _encode(cfg, variables):
     return functools.partial(policy.encode_panoramas, variables, cfg.agent)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_pool_table_equals_direct_encoding(setup):
     cfg, _, params, variables, _ = setup
     encode = _encode(cfg, variables)
@@ -47,6 +49,8 @@ def test_pool_table_equals_direct_encoding(setup):
     np.testing.assert_allclose(table.reshape(p * k, -1), direct, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 @pytest.mark.parametrize("capacity", [3, 64], ids=["several_chunks", "one_chunk"])
 def test_segment_embeddings_and_gradients_equal_per_step(setup, capacity):
     cfg, _, params, variables, _ = setup
@@ -69,6 +73,8 @@ def test_segment_embeddings_and_gradients_equal_per_step(setup, capacity):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_replay_reproduces_the_rollout(setup):
     cfg, actor, params, variables, loc_variables = setup
     num_envs, length = 3, 12
@@ -111,6 +117,8 @@ def test_goal_match_replay_reproduces_the_rollout(setup):
         actor.replay(variables, params, carry.agent_state, records, jax.random.PRNGKey(6), train=False)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_evaluation_results_do_not_depend_on_the_chunk_size(setup):
     from memonav_jax.evaluate.batch import evaluate_pool
 

@@ -22,6 +22,8 @@ def assert_close(a, b):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_init_holds_the_policy_and_loc_variables_of_their_own_initialisers():
     cfg = small("memonav")
     agent, obs, key = Agent(cfg), random_obs(1), jax.random.PRNGKey(4)
@@ -45,6 +47,8 @@ def agent_variables(cfg):
     return {"policy": variables_of(cfg), "loc": loc}
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 @pytest.mark.parametrize("name", ["memonav", "goal_match"])
 def test_encode_is_f_vis_of_both_panoramas_and_f_loc_of_the_goal(name):
     cfg = small("memonav", goal_match=name == "goal_match")
@@ -60,6 +64,8 @@ def test_encode_is_f_vis_of_both_panoramas_and_f_loc_of_the_goal(name):
     assert (got.goal_loc is None) == (not cfg.goal_match)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 @pytest.mark.parametrize("name", ["goal_match", "cnnlstm"])
 def test_step_equals_agent_step_with_the_f_loc_embeddings(name):
     """Agent.step embeds the view (and, with goal_match, the goal) with F_loc, then runs

@@ -121,6 +121,8 @@ def test_running_mean_and_var_merges_batches_and_floors_variance():
     np.testing.assert_allclose(out, expected, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_localization_encoder_unit_norm_and_batch_norm_option(small_batch):
     model = LocalizationEncoder(**SMALL, out_dim=8)
     out, variables = jax.jit(model.init_with_output)(key(4), *small_batch)

@@ -180,6 +180,8 @@ def test_presets_follow_the_paper():
 # ---- shapes ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 @pytest.mark.parametrize("name", ("memonav", "vgm", "cnnlstm", "bf16") + ABLATIONS)
 def test_output_shapes_of_every_variant_and_ablation(name):
     cfg = small(name)
@@ -207,6 +209,8 @@ def test_output_shapes_of_every_variant_and_ablation(name):
 # ---- masking --------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 @pytest.mark.parametrize("name", list(MASK_CONFIGS))
 def test_padded_and_forgotten_slots_have_no_influence(name):
     cfg = MASK_CONFIGS[name]
@@ -306,6 +310,8 @@ def test_recurrent_ltm_is_zeroed_at_episode_start():
 # ---- steps ----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_jitted_batch_step_keeps_envs_apart():
     """Swapping the two envs swaps every result; changing env 0's inputs leaves env 1's alone."""
     cfg = MASK_CONFIGS["full"]
@@ -367,6 +373,8 @@ def first_steps(resets=()):
     return jnp.asarray(starts)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 @pytest.mark.parametrize("name", ["recurrent_ltm", "cnnlstm"])
 def test_scanned_steps_with_an_episode_reset(name):
     """Env 0 restarts at RESET_AT: its outputs from there on do not depend on what came before;
@@ -430,6 +438,8 @@ def test_step_is_not_retraced_across_calls():
 # ---- gradients ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_gradient_reaches_visual_encoder_graph_and_ltm():
     cfg = MASK_CONFIGS["full"]
     variables, net = variables_of(cfg), policy.MemoNavNet(cfg)
@@ -452,6 +462,8 @@ def test_gradient_reaches_visual_encoder_graph_and_ltm():
         assert all(norm(leaf) > 0 for leaf in jax.tree_util.tree_leaves(layer))
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_real_initialisation():
     """init_params: zero LTM token, orthogonal LSTM and heads (actor gain 0.01), zero biases."""
     cfg = MASK_CONFIGS["full"]
@@ -573,6 +585,8 @@ def test_the_paper_configs_leave_goal_match_off(name):
 # ---- bearing head (beyond the paper, training only) ---------------------------------------------
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_bearing_head_adds_only_its_own_parameters_and_leaves_the_policy_unchanged():
     paper, bearing = small("memonav"), small("memonav", bearing_head=True)
     plain, headed = variables_of(paper), variables_of(bearing)

@@ -54,6 +54,8 @@ def test_without_platforms_the_installed_plugins_decide(env):
     assert compilation.cpu_only() == expected
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_importing_the_package_starts_no_backend_so_the_flag_still_acts():
     """XLA reads XLA_FLAGS when its first backend starts: the CLIs' imports must not start one."""
     code = textwrap.dedent("""

@@ -92,6 +92,8 @@ def random_rollout(template):
     return bank, traj, actions, depth, (scenes, poses)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_random_actions_never_penetrate_or_leave_the_house(random_rollout):
     bank, traj, _, depth, _ = random_rollout
     assert np.isfinite(traj).all()
@@ -102,6 +104,8 @@ def test_random_actions_never_penetrate_or_leave_the_house(random_rollout):
     assert (depth < TOUCHING).mean() > 0.05, "too few contacts: the test would not exercise the walls"
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_random_actions_move_as_commanded(random_rollout):
     _, traj, actions, depth, _ = random_rollout
     step = np.linalg.norm(np.diff(traj[..., :2], axis=0), axis=-1)
@@ -117,6 +121,8 @@ def test_random_actions_move_as_commanded(random_rollout):
     assert (np.abs(traj[..., 2]) <= np.pi + 1e-6).all()
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_nearest_boxes_physics_equals_all_boxes(template, random_rollout):
     """One forward move from N_ENVS recorded states in contact, culled (default) vs all boxes."""
     assert CFG.nearest_boxes is not None and CFG.nearest_boxes < NUM_BOXES - FIRST_OBJECT_SLOT
@@ -182,6 +188,8 @@ def scripted_rollout(template):
     return run(template, scenes, poses, actions)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_head_on_wall_stops_the_agent(scripted_rollout):
     bank, traj = scripted_rollout
     y = traj[:, HEAD_ON, 1]
@@ -193,6 +201,8 @@ def test_head_on_wall_stops_the_agent(scripted_rollout):
     assert y.min() - AGENT_RADIUS > -ALLOWED_PENETRATION
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_walking_into_a_wall_at_45_degrees_slides_along_it(scripted_rollout):
     _, traj = scripted_rollout
     x, y = traj[:, SLIDE, 0], traj[:, SLIDE, 1]
@@ -204,6 +214,8 @@ def test_walking_into_a_wall_at_45_degrees_slides_along_it(scripted_rollout):
     assert (ROOM[0] - x - AGENT_RADIUS > -ALLOWED_PENETRATION).all()
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_low_box_corner_is_not_walked_through(scripted_rollout):
     bank, traj = scripted_rollout
     low_box_scene = jax.tree_util.tree_map(lambda a: a[LOW_BOX], bank)
@@ -212,6 +224,8 @@ def test_low_box_corner_is_not_walked_through(scripted_rollout):
     assert (depth < TOUCHING).any(), "the scenario never touched the low box"
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_pushing_into_a_wedge_does_not_creep_in(scripted_rollout):
     bank, traj = scripted_rollout
     depth = np.asarray(batched_penetration(bank, jnp.asarray(traj)))[:, WEDGES]
@@ -222,6 +236,8 @@ def test_pushing_into_a_wedge_does_not_creep_in(scripted_rollout):
     assert (progress > 0.05).all()
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_free_space_forward_is_exact(scripted_rollout):
     _, traj = scripted_rollout
     start, after = traj[0, FREE_SPACE], traj[1, FREE_SPACE]
@@ -230,6 +246,8 @@ def test_free_space_forward_is_exact(scripted_rollout):
     np.testing.assert_array_equal(after[:, 2], start[:, 2])
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_turns_are_exact_and_wrapped(scripted_rollout):
     _, traj = scripted_rollout
     k = np.arange(N_STEPS + 1)
@@ -241,6 +259,8 @@ def test_turns_are_exact_and_wrapped(scripted_rollout):
     assert (traj[..., 2] > -np.pi).all() and (traj[..., 2] <= np.pi).all()
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_stop_keeps_the_pose(scripted_rollout):
     _, traj = scripted_rollout
     np.testing.assert_array_equal(traj[:, STOPPING], np.broadcast_to(traj[0, STOPPING], (N_STEPS + 1, 3)))
@@ -248,6 +268,8 @@ def test_stop_keeps_the_pose(scripted_rollout):
 
 # ---------------------------------------------------------------- noise
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_noisy_actions_match_the_configured_statistics(template):
     cfg = dataclasses.replace(CFG, noise=True)
     n = 600

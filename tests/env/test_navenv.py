@@ -30,6 +30,8 @@ def batched(world):
     return reset, step
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_step_is_traced_once(world):
     env, params = world
 
@@ -44,6 +46,8 @@ def test_step_is_traced_once(world):
     chex.clear_trace_counter()
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_same_seed_same_trajectory(world, batched):
     env, params = world
     reset, step = batched
@@ -79,6 +83,8 @@ def stop_at(env, params, state, xy):
     return env.step(params, moved, jnp.int32(navenv.STOP), auto_reset=False)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_stop_at_each_goal_reaches_them_in_order(world):
     env, params = world
     state = env.reset_to(params, jnp.int32(0), jax.random.PRNGKey(0))
@@ -92,6 +98,8 @@ def test_stop_at_each_goal_reaches_them_in_order(world):
     assert float(second.info["episode/success"]) == 1.0 and float(second.info["episode/progress"]) == 1.0
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_stop_far_from_the_goal_ends_the_episode_as_a_failure(world):
     env, params = world
     state = env.reset_to(params, jnp.int32(1), jax.random.PRNGKey(0))
@@ -100,6 +108,8 @@ def test_stop_far_from_the_goal_ends_the_episode_as_a_failure(world):
     assert float(out.info["episode/progress"]) == 0.0
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_step_limit_ends_the_episode(world):
     env, params = world
     short = navenv.NavEnv(navenv.EnvConfig(panorama=PANO, max_steps=3), 64)
@@ -109,6 +119,8 @@ def test_step_limit_ends_the_episode(world):
     assert bool(state.done) and int(state.info["episode/steps"]) == 3
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_random_policy_100k_steps_stay_valid(world):
     """≥ 100,000 random env-steps with auto-reset: no NaN, no penetration, finite distances."""
     env, params = world

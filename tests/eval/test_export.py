@@ -49,6 +49,7 @@ def observations(cfg, batch, seed):
     return {"rgb": rgb(), "depth": depth(), "goal_rgb": rgb(), "goal_depth": depth()}
 
 
+@pytest.mark.ci
 @pytest.mark.slow
 @pytest.mark.parametrize("batch", [1, 7])
 def test_exported_step_equals_the_live_model(trained, batch):
@@ -109,6 +110,7 @@ def test_exported_goal_match_step_embeds_the_goal_itself_and_equals_the_live_mod
         state_exp = dict(state_exp, prev_action=action)
 
 
+@pytest.mark.ci
 @pytest.mark.slow
 def test_manifest_describes_the_export(trained):
     _, _, _, _, out = trained
@@ -118,6 +120,7 @@ def test_manifest_describes_the_export(trained):
     assert set(manifest["sha256"]) == {"policy_step.stablehlo", "params.npz", "initial_state.npz"}
 
 
+@pytest.mark.ci
 @pytest.mark.slow
 def test_manifest_carries_the_input_spec(trained):
     cfg, _, _, _, out = trained
@@ -148,6 +151,8 @@ def bad_inputs(cfg, loaded):
     ]
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_wrong_inputs_get_a_clear_error(trained):
     cfg, _, _, _, out = trained
     loaded = exported.load(out)
@@ -157,6 +162,8 @@ def test_wrong_inputs_get_a_clear_error(trained):
     assert loaded.compiled_batch_sizes == []  # refused before compiling
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_step_compiles_once_per_batch_size(trained):
     from jax._src.dispatch import BACKEND_COMPILE_EVENT
 
@@ -179,6 +186,8 @@ def test_step_compiles_once_per_batch_size(trained):
     assert loaded.compiled_batch_sizes == [2, 3]
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_altered_or_missing_artefacts_are_refused(trained, tmp_path):
     import shutil
 

@@ -50,6 +50,8 @@ def stopping(setup):
     return setup["record"](with_stop_bias(setup["variables"], 30.0))
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_shapes(setup):
     traj, cfg = setup["walking"], setup["cfg"]
     t, e, m, d = MAX_STEPS, len(IDS), cfg.agent.capacity, cfg.agent.embed_dim
@@ -63,6 +65,8 @@ def test_shapes(setup):
     np.testing.assert_allclose(traj.start, np.asarray(setup["params"].pool.start)[IDS])
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_memory_invariants(setup):
     traj = setup["walking"]
     assert not np.any(traj.forgotten & ~traj.valid), "forgotten must be a subset of valid"
@@ -73,6 +77,8 @@ def test_memory_invariants(setup):
     assert traj.valid.sum(-1).max() > 3, "the walking agent should build a map of several nodes"
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_forgetting_recorded_after_the_update(setup):
     traj = setup["walking"]
     nodes, forgotten = traj.valid.sum(-1), traj.forgotten.sum(-1)
@@ -80,6 +86,8 @@ def test_forgetting_recorded_after_the_update(setup):
     assert forgotten.max() > 0
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_attention_is_zero_on_masked_slots(setup):
     traj = setup["walking"]
     att = traj.goal_attention
@@ -104,6 +112,8 @@ def reference_node_xy(traj) -> np.ndarray:
     return out
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_node_positions_match_reference(setup):
     traj = setup["walking"]
     np.testing.assert_allclose(traj.node_xy, reference_node_xy(traj), rtol=0, atol=1e-6)
@@ -112,6 +122,8 @@ def test_node_positions_match_reference(setup):
     assert moved.max() > 0.2, "the walking agent should leave its start"
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_done_latch_and_lengths(setup, stopping):
     walking = setup["walking"]
     for traj in (walking, stopping):
@@ -126,12 +138,16 @@ def test_done_latch_and_lengths(setup, stopping):
     np.testing.assert_allclose(stopping.final_pose, stopping.pose[0], atol=1e-4)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_same_key_same_record(setup):
     again = setup["record"](with_stop_bias(setup["variables"], -30.0))
     for field in ("pose", "action", "valid", "forgotten", "node_xy", "ltm"):
         np.testing.assert_array_equal(getattr(again, field), getattr(setup["walking"], field), err_msg=field)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_views_are_the_env_observations(setup):
     traj, env, params = setup["walking"], setup["env"], setup["params"]
     rgb, goal_rgb = trajectory.views_at(env, params, traj, 1, [0, 5, 7])  # padded to 4 inside, sliced back
@@ -144,6 +160,8 @@ def test_views_are_the_env_observations(setup):
         trajectory.views_at(env, params, traj, 1, [MAX_STEPS])
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 @pytest.mark.parametrize("ids, message", [
     (np.array([0, 3]), "outside the pool of 3"),
     (np.array([[0]]), "1-D"),
@@ -156,6 +174,8 @@ def test_bad_episode_ids(setup, ids, message):
                                    jax.random.PRNGKey(0))
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_bad_flags(setup):
     args = (setup["actor"], setup["variables"], setup["loc"], setup["params"], IDS, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="greedy"):

@@ -27,6 +27,8 @@ def timed_parts(capsys, *args: str) -> list[str]:
     return [x["part"] for x in lines]
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_every_part_of_a_stage_is_timed(capsys):
     assert timed_parts(capsys, "--stages", "bc") == [p for p in PARTS if p.startswith("bc/")]
 
@@ -36,6 +38,8 @@ def test_every_part_is_timed(capsys):
     assert timed_parts(capsys) == PARTS
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_env_steps_per_update_are_the_steps_the_segments_record():
     cfg = tiny_config()
     actor, key = Actor(world.make_env(cfg), cfg.agent), jax.random.PRNGKey(0)

@@ -7,6 +7,7 @@ import json
 import time
 
 import jax
+import pytest
 
 from memonav_jax import world
 from memonav_jax.acting.actor import Actor
@@ -21,6 +22,8 @@ def json_lines(text: str) -> list[dict]:
     return [json.loads(x) for x in text.splitlines()]
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_bench_pieces_times_every_piece_within_the_runs_wall_clock(capsys):
     args = ["--config", "configs/quick.yaml", "--panoramas", "8", "--envs", "4", "--repeats", "1", "--scenes", "1"]
     start = time.perf_counter()
@@ -35,6 +38,8 @@ def test_bench_pieces_times_every_piece_within_the_runs_wall_clock(capsys):
     assert sum(x["compile_s"] + x["seconds"] for x in lines) < wall  # each piece also ran once untimed
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_each_pieces_item_count_is_the_batch_it_processes():
     cfg = tiny_config()
     actor, key = Actor(world.make_env(cfg), cfg.agent), jax.random.PRNGKey(0)
@@ -50,6 +55,8 @@ def test_each_pieces_item_count_is_the_batch_it_processes():
     assert agent_batches == {pieces["agent_forward"][2]} == {pieces["agent_grad"][2]} == {3}
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_bench_pieces_cost_mode_counts_more_work_for_a_gradient(capsys):
     args = ["--config", "configs/quick.yaml", "--panoramas", "8", "--envs", "4", "--scenes", "1", "--cost"]
     assert bench_pieces.main(args + TINY) == 0

@@ -26,6 +26,8 @@ def _bench(capsys, *args) -> tuple[dict, str]:
     return record, err
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_bench_train_reports_one_timed_ppo_run_and_its_progress(capsys):
     record, err = _bench(capsys, "--stage", "ppo")
     assert (record["stage"], record["replay"]) == ("ppo", "parallel")
@@ -88,6 +90,8 @@ def test_bench_train_refuses_bad_input_with_a_message(capsys):
     assert "--pool-size must be >= 1" in capsys.readouterr().err
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_lower_only_sizes_each_program_without_compiling_it(capsys):
     records, err = _bench_all(capsys, "--stage", "bc", "ppo", "--lower-only")
     assert [r["stage"] for r in records] == ["bc", "ppo"]

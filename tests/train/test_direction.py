@@ -40,6 +40,8 @@ def setup():
     return cfg, actor, params, job_lib.fresh_policy(cfg, jax.random.PRNGKey(0))
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_the_labels_are_the_paths_direction_at_the_sampled_views(setup):
     cfg, actor, params, _ = setup
     key = jax.random.PRNGKey(3)
@@ -54,6 +56,8 @@ def test_the_labels_are_the_paths_direction_at_the_sampled_views(setup):
     np.testing.assert_array_equal(obs.goal.rgb, params.goal_rgb[episode, 0])
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_an_update_changes_f_vis_and_its_input_statistics_only(setup):
     cfg, actor, params, variables = setup
     state = direction.new_state(actor, cfg.vis_pretrain, variables, jax.random.PRNGKey(1))
@@ -94,6 +98,8 @@ def test_the_job_pretrains_f_vis_once_before_bc_and_not_on_resume(tmp_path, monk
     assert_finite_tree(variables)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_held_out_scores_are_the_heads_scores_on_the_views_of_the_given_episodes(setup):
     cfg, actor, params, variables = setup
     state = direction.new_state(actor, cfg.vis_pretrain, variables, jax.random.PRNGKey(1))

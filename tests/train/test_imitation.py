@@ -45,6 +45,8 @@ def learner(setup, beta, wrong_stop="expert", key=3):
     return carry, run(carry, jax.random.PRNGKey(key))
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_labels_are_the_experts_action_at_each_visited_state(setup):
     cfg, _actor, params, _, _ = setup
     _, (_, segment, _, _) = learner(setup, 0.0)
@@ -71,6 +73,8 @@ def test_wrong_stop_end_lets_the_learners_stop_end_the_episode():
     np.testing.assert_array_equal(executed, [1, STOP, 1, 3])
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_beta_one_reproduces_bc_on_the_same_episodes(setup):
     cfg, actor, params, variables, loc = setup
     carry, (_, segment, _, _) = learner(setup, 1.0)
@@ -86,6 +90,8 @@ def test_beta_one_reproduces_bc_on_the_same_episodes(setup):
     np.testing.assert_allclose(dagger_parts["action_ce"], bc_parts["action_ce"], rtol=1e-5)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_a_frozen_f_vis_gets_no_gradient_and_the_rest_does(setup):
     cfg, actor, params, variables, loc = setup
     carry = actor.initial_carry(params, jax.random.PRNGKey(2), 4)
@@ -104,6 +110,8 @@ def test_beta_schedule_runs_from_start_to_end():
     np.testing.assert_allclose([dagger.beta_at(cfg, u) for u in (0, 2, 4, 10)], [0.8, 0.5, 0.2, 0.2], rtol=1e-6)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_clips_start_at_random_phases_with_memory_reset(setup):
     _cfg, actor, params, _, loc = setup
     streams = jax.jit(lambda k: imitation.warm_start(actor, params, k, 8, T))(jax.random.PRNGKey(6))
@@ -113,6 +121,8 @@ def test_clips_start_at_random_phases_with_memory_reset(setup):
     assert np.any(records.step[0] > 0)  # some clips start inside their episode
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_goal_yaw_augmentation_rolls_each_goal_panorama(setup):
     _, _, params, _, _ = setup
     rolled = imitation.augment_goal_yaw(params, jax.random.PRNGKey(7))
@@ -128,6 +138,8 @@ def test_goal_yaw_augmentation_rolls_each_goal_panorama(setup):
     assert len(shifts) > 1
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_bc_trains_on_the_rolled_goal_panoramas(setup):
     cfg, actor, params, variables, loc = setup
     state = new_train_state(variables, loc, bc.bc_optimizer(cfg.bc), jax.random.PRNGKey(8))
@@ -149,6 +161,8 @@ def test_stop_labels_are_weighted():
     np.testing.assert_array_equal(imitation.class_weights(labels, 4.0), [[4.0, 1.0], [1.0, 4.0]])
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_imitation_pool_mixes_one_goal_and_multi_goal_episodes(setup):
     cfg = setup[0]
     scene = scene_at(world.scene_bank(cfg, "train"), 0)
@@ -159,6 +173,8 @@ def test_imitation_pool_mixes_one_goal_and_multi_goal_episodes(setup):
     assert episodes.num_goals_of("imitation") == 4
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_the_expert_stops_inside_the_success_radius_with_its_margin():
     expert_cfg = geodesic.expert_for(1.0)
     assert expert_cfg.stop_radius == pytest.approx(1.0 - geodesic.STOP_MARGIN)
@@ -170,6 +186,8 @@ def test_the_expert_stops_inside_the_success_radius_with_its_margin():
         geodesic.expert_for(0.1)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_ppo_value_warmup_changes_only_the_critic(setup):
     _cfg, actor, params, variables, loc = setup
     pcfg = tiny_config("ppo.value_warmup_updates=1", "ppo.expert_coef=1.0", "ppo.expert_decay_updates=4").ppo
@@ -195,6 +213,8 @@ def test_value_clip_zero_is_the_plain_squared_error_and_expert_weight_decays():
     assert float(losses.decayed(0.5, 0, 100)) == 0.5
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_dagger_resume_is_exact(tmp_path):
     cfg = tiny_config("run.stages=[dagger]", "dagger.updates=3", "eval.every=0")
     full, _ = job_lib.run(cfg, tmp_path / "full", tensorboard=False)

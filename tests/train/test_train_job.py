@@ -24,6 +24,8 @@ def uninterrupted(tmp_path_factory):
     return run_dir, variables, loc
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_job_writes_metrics_checkpoints_and_config(uninterrupted):
     run_dir, variables, _ = uninterrupted
     assert_finite_tree(variables)
@@ -38,6 +40,8 @@ def test_job_writes_metrics_checkpoints_and_config(uninterrupted):
     assert Checkpointer(run_dir / "checkpoints").latest_step() == 4
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_each_stage_validates_at_its_end_unless_eval_every_is_zero(uninterrupted, tmp_path):
     run_dir, _, _ = uninterrupted
     lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
@@ -53,6 +57,8 @@ def untimed(run_dir):
     return [{k: v for k, v in x.items() if not k.endswith(("_s", "/sps"))} for x in lines]
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_compiling_stages_ahead_changes_no_number(uninterrupted, tmp_path):
     run_dir, variables, _ = uninterrupted  # compiled its stages ahead (run.compile_ahead's default)
     plain, _ = job_lib.run(tiny_config(STAGES, "run.compile_ahead=false"), tmp_path, tensorboard=False)
@@ -60,6 +66,8 @@ def test_compiling_stages_ahead_changes_no_number(uninterrupted, tmp_path):
     assert untimed(tmp_path) == untimed(run_dir)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_each_stage_runs_the_update_compiled_for_it_ahead(tmp_path, monkeypatch, capfd):
     taken, take = {}, job_lib.AheadCompiler.take
 
@@ -75,6 +83,7 @@ def test_each_stage_runs_the_update_compiled_for_it_ahead(tmp_path, monkeypatch,
     assert "compiling it again" not in err and "ahead failed" not in err
 
 
+@pytest.mark.ci
 @pytest.mark.slow
 def test_resume_gives_identical_parameters(uninterrupted, tmp_path):
     _, variables, _ = uninterrupted
@@ -95,12 +104,15 @@ def test_resume_logs_each_step_once(tmp_path):
     assert steps == [1, 2, 3, 4]
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_resume_with_another_config_is_refused(uninterrupted):
     run_dir, _, _ = uninterrupted
     with pytest.raises(CheckpointError, match="another config"):
         job_lib.Job(tiny_config(STAGES, "ppo.lr=1e-3"), run_dir, resume=True, tensorboard=False)
 
 
+@pytest.mark.ci
 @pytest.mark.slow
 def test_time_limit_checkpoints_and_stops_then_resume_is_identical(uninterrupted, tmp_path):
     _, variables, _ = uninterrupted
@@ -121,6 +133,8 @@ def test_resume_may_lengthen_the_current_and_later_stages(tmp_path):
     assert (meta["stage"], meta["stage_update"], meta["completed"]) == ("ppo", cfg.ppo.updates + 1, True)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_resume_may_not_change_a_finished_stage_or_go_below_the_checkpoint(uninterrupted):
     run_dir, _, _ = uninterrupted  # its latest checkpoint is PPO's last update
     cfg = tiny_config(STAGES)
@@ -130,6 +144,8 @@ def test_resume_may_not_change_a_finished_stage_or_go_below_the_checkpoint(unint
         job_lib.Job(tiny_config(STAGES, f"ppo.updates={cfg.ppo.updates - 1}"), run_dir, resume=True, tensorboard=False)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_a_fresh_run_never_overwrites_an_existing_run(uninterrupted):
     run_dir, _, _ = uninterrupted
     with pytest.raises(CheckpointError, match="already holds checkpoints"):
@@ -153,6 +169,8 @@ def test_resume_without_checkpoint_is_a_clear_cli_error(tmp_path, capsys):
     assert "holds no checkpoint" in capsys.readouterr().err
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_corrupted_checkpoint_is_a_clear_error(uninterrupted, tmp_path):
     import shutil
 
@@ -181,6 +199,8 @@ def test_bad_override_is_refused_before_compiling(tmp_path, capsys):
         assert says in capsys.readouterr().err
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_nan_stops_training_and_keeps_the_last_good_checkpoint(tmp_path):
     cfg = tiny_config("run.stages=[bc]", "bc.updates=3", "bc.lr=1e38", "bc.max_grad_norm=1e38")
     with pytest.raises(job_lib.TrainingDiverged, match="last good checkpoint"):
@@ -190,6 +210,8 @@ def test_nan_stops_training_and_keeps_the_last_good_checkpoint(tmp_path):
     assert_finite_tree(policy["variables"])
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_pretrain_stage_reports_recall(tmp_path):
     job_lib.run(tiny_config("run.stages=[pretrain]"), tmp_path, tensorboard=False)
     lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
