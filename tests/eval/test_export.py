@@ -49,7 +49,6 @@ def observations(cfg, batch, seed):
     return {"rgb": rgb(), "depth": depth(), "goal_rgb": rgb(), "goal_depth": depth()}
 
 
-@pytest.mark.ci
 @pytest.mark.slow
 @pytest.mark.parametrize("batch", [1, 7])
 def test_exported_step_equals_the_live_model(trained, batch):
@@ -110,7 +109,6 @@ def test_exported_goal_match_step_embeds_the_goal_itself_and_equals_the_live_mod
         state_exp = dict(state_exp, prev_action=action)
 
 
-@pytest.mark.ci
 @pytest.mark.slow
 def test_manifest_describes_the_export(trained):
     _, _, _, _, out = trained
@@ -120,7 +118,6 @@ def test_manifest_describes_the_export(trained):
     assert set(manifest["sha256"]) == {"policy_step.stablehlo", "params.npz", "initial_state.npz"}
 
 
-@pytest.mark.ci
 @pytest.mark.slow
 def test_manifest_carries_the_input_spec(trained):
     cfg, _, _, _, out = trained

@@ -83,7 +83,6 @@ def test_each_stage_runs_the_update_compiled_for_it_ahead(tmp_path, monkeypatch,
     assert "compiling it again" not in err and "ahead failed" not in err
 
 
-@pytest.mark.ci
 @pytest.mark.slow
 def test_resume_gives_identical_parameters(uninterrupted, tmp_path):
     _, variables, _ = uninterrupted
@@ -112,7 +111,6 @@ def test_resume_with_another_config_is_refused(uninterrupted):
         job_lib.Job(tiny_config(STAGES, "ppo.lr=1e-3"), run_dir, resume=True, tensorboard=False)
 
 
-@pytest.mark.ci
 @pytest.mark.slow
 def test_time_limit_checkpoints_and_stops_then_resume_is_identical(uninterrupted, tmp_path):
     _, variables, _ = uninterrupted
