@@ -8,6 +8,7 @@
 Each (stage, replay) pair of --stage × --replay is a case.  The scenes and the episode pool are built
 once; the updates are lowered in turn and compiled at once on host threads (on a CPU backend one after
 another), then timed one case after the other, so a baseline (`--replay scan`) is measured in the same process as the fast path.
+--one-at-a-time lowers, compiles and times each case before the next.
 --replay auto takes the replay the config implies (`acting.replay.replay_mode`), scan forces the
 step-by-step replay, parallel refuses a config where the parallel replay is not exact.  The global
 env count is `<stage>.num_envs × devices` unless --num-envs is given (so per-device work stays fixed
@@ -63,10 +64,13 @@ def parse_args(argv):
                    help="episodes in the pool the envs draw from (the rate does not depend on it; its goal "
                         "panoramas are rendered at start-up)")
     p.add_argument("--no-flops", action="store_true",
-                   help="skip the per-piece FLOP count (it compiles each piece; the rate is measured either way)")
+                   help="skip the per-piece FLOP count (each piece compiled on the host CPU; the rate is measured either way)")
     p.add_argument("--lower-only", action="store_true",
                    help="only trace and lower each case and print its StableHLO line count (the size of the "
                         "program XLA would compile); no compile, no timing")
+    p.add_argument("--one-at-a-time", action="store_true",
+                   help="lower, compile and time each case before the next (each case's line is out before the "
+                        "next compiles, and no compile shares the host with another)")
     p.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. agent.compute_dtype=bfloat16")
     args = parse_with_overrides(p, argv)
     for name in ("updates", "scenes", "pool_size"):
@@ -344,9 +348,10 @@ def main(argv=None) -> int:
     for case, model_gflop in zip(cases, model_gflops):
         if model_gflop:
             progress(f"{case.name}: model FLOPs {model_gflop:.2f} GFLOP per env-step", begin)
-    built = lower_and_compile(cases, params, begin)
+    built = [None] * len(cases) if args.one_at_a_time else lower_and_compile(cases, params, begin)
     peak = peak_for(jax.devices()[0])
     for case, case_built, model_gflop in zip(cases, built, model_gflops):  # each line printed once its case is timed
+        case_built = case_built or lower_and_compile([case], params, begin)[0]
         record = time_case(case, case_built, params, args.updates, begin)
         print(json.dumps({**with_flops(record, model_gflop, peak), "peak_bytes": peak_bytes()}), flush=True)
     return 0

@@ -97,3 +97,26 @@ def test_lower_only_sizes_each_program_without_compiling_it(capsys):
     assert [r["stage"] for r in records] == ["bc", "ppo"]
     assert all(r["stablehlo_lines"] > 1000 and r["lower_s"] > 0 for r in records)
     assert "compil" not in err and "env-steps/s" not in err
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_one_at_a_time_times_each_case_before_the_next_compiles(capsys, monkeypatch):
+    calls = []
+
+    def lower_and_compile(cases, params, begin):
+        calls.extend(("compile", case.name) for case in cases)
+        return [{"case": case.name} for case in cases]
+
+    def time_case(case, built, params, updates, begin):
+        assert built == {"case": case.name}
+        calls.append(("time", case.name))
+        return {"stage": case.stage, "env_steps_per_s": 1.0, "devices": 1}
+
+    monkeypatch.setattr(bench_train, "lower_and_compile", lower_and_compile)
+    monkeypatch.setattr(bench_train, "time_case", time_case)
+    records, _ = _bench_all(capsys, "--stage", "bc", "--replay", "parallel", "scan", "--no-flops", "--one-at-a-time")
+    names = [name for _, name in calls[::2]]
+    assert len(names) == 2 and names[0] != names[1]
+    assert calls == [("compile", names[0]), ("time", names[0]), ("compile", names[1]), ("time", names[1])]
+    assert [r["stage"] for r in records] == ["bc", "bc"]
