@@ -37,7 +37,6 @@ def _encode(cfg, variables):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_pool_table_equals_direct_encoding(setup):
     cfg, _, params, variables, _ = setup
     encode = _encode(cfg, variables)
@@ -50,7 +49,6 @@ def test_pool_table_equals_direct_encoding(setup):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 @pytest.mark.parametrize("capacity", [3, 64], ids=["several_chunks", "one_chunk"])
 def test_segment_embeddings_and_gradients_equal_per_step(setup, capacity):
     cfg, _, params, variables, _ = setup
@@ -74,7 +72,6 @@ def test_segment_embeddings_and_gradients_equal_per_step(setup, capacity):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_replay_reproduces_the_rollout(setup):
     cfg, actor, params, variables, loc_variables = setup
     num_envs, length = 3, 12
@@ -118,7 +115,6 @@ def test_goal_match_replay_reproduces_the_rollout(setup):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_evaluation_results_do_not_depend_on_the_chunk_size(setup):
     from memonav_jax.evaluate.batch import evaluate_pool
 

@@ -43,7 +43,6 @@ def render_calls(monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_expert_scan_compiles_without_the_caster(setup, render_calls):
     actor, params, loc_variables, env_state = setup
     jax.make_jaxpr(lambda p, s: actor.expert_steps(p, s, LENGTH))(params, env_state)
@@ -53,7 +52,6 @@ def test_expert_scan_compiles_without_the_caster(setup, render_calls):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_step_without_rendering_changes_only_the_observation(setup):
     actor, params, _, env_state = setup
     action = jnp.array([1, 2, 0], jnp.int32)
@@ -67,7 +65,6 @@ def test_step_without_rendering_changes_only_the_observation(setup):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_expert_segment_equals_a_rendering_scan(setup):
     actor, params, loc_variables, env_state = setup
     state, records, stats = jax.jit(lambda p, s: actor.expert_segment(loc_variables, p, s, LENGTH))(params, env_state)

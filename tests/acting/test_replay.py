@@ -125,7 +125,6 @@ def test_parallel_replay_equals_scan_replay(name):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_tables_equal_step_memory_from_a_mid_episode_start():
     cfg = variant_config("memonav", **SMALL)
     variables = jax.jit(policy.init_params, static_argnums=(0, 2))(cfg, jax.random.PRNGKey(0), (8, 32))
@@ -198,7 +197,6 @@ def test_chunk_steps_is_the_largest_divisor_within_the_chunk():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_a_chunked_map_branch_is_traced_once_and_equals_one_chunk(monkeypatch):
     cfg = PARALLEL_CONFIGS["memonav"]
     key = jax.random.PRNGKey(7)

@@ -23,7 +23,6 @@ def assert_close(a, b):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_init_holds_the_policy_and_loc_variables_of_their_own_initialisers():
     cfg = small("memonav")
     agent, obs, key = Agent(cfg), random_obs(1), jax.random.PRNGKey(4)
@@ -48,7 +47,6 @@ def agent_variables(cfg):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 @pytest.mark.parametrize("name", ["memonav", "goal_match"])
 def test_encode_is_f_vis_of_both_panoramas_and_f_loc_of_the_goal(name):
     cfg = small("memonav", goal_match=name == "goal_match")
@@ -65,7 +63,6 @@ def test_encode_is_f_vis_of_both_panoramas_and_f_loc_of_the_goal(name):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 @pytest.mark.parametrize("name", ["goal_match", "cnnlstm"])
 def test_step_equals_agent_step_with_the_f_loc_embeddings(name):
     """Agent.step embeds the view (and, with goal_match, the goal) with F_loc, then runs

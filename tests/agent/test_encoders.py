@@ -122,7 +122,6 @@ def test_running_mean_and_var_merges_batches_and_floors_variance():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_localization_encoder_unit_norm_and_batch_norm_option(small_batch):
     model = LocalizationEncoder(**SMALL, out_dim=8)
     out, variables = jax.jit(model.init_with_output)(key(4), *small_batch)

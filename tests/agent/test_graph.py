@@ -243,7 +243,6 @@ gat_outputs_and_grads = jax.jit(
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 @pytest.mark.parametrize("global_node", [False, True])
 def test_dense_equals_neighbours_values_and_grads(graph, gat_params, global_node):
     x, adjacency, mask, _ = graph

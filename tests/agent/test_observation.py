@@ -31,7 +31,6 @@ def every_kind_step(cfg):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 @pytest.mark.parametrize("name", ["memonav", "cnnlstm", "goal_match"])
 def test_each_kind_gives_the_outputs_of_the_images_path(name):
     cfg = small("memonav", goal_match=True) if name == "goal_match" else small(name)

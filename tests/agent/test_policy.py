@@ -181,7 +181,6 @@ def test_presets_follow_the_paper():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 @pytest.mark.parametrize("name", ("memonav", "vgm", "cnnlstm", "bf16") + ABLATIONS)
 def test_output_shapes_of_every_variant_and_ablation(name):
     cfg = small(name)
@@ -210,7 +209,6 @@ def test_output_shapes_of_every_variant_and_ablation(name):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 @pytest.mark.parametrize("name", list(MASK_CONFIGS))
 def test_padded_and_forgotten_slots_have_no_influence(name):
     cfg = MASK_CONFIGS[name]
@@ -311,7 +309,6 @@ def test_recurrent_ltm_is_zeroed_at_episode_start():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_jitted_batch_step_keeps_envs_apart():
     """Swapping the two envs swaps every result; changing env 0's inputs leaves env 1's alone."""
     cfg = MASK_CONFIGS["full"]
@@ -374,7 +371,6 @@ def first_steps(resets=()):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 @pytest.mark.parametrize("name", ["recurrent_ltm", "cnnlstm"])
 def test_scanned_steps_with_an_episode_reset(name):
     """Env 0 restarts at RESET_AT: its outputs from there on do not depend on what came before;
@@ -439,7 +435,6 @@ def test_step_is_not_retraced_across_calls():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_gradient_reaches_visual_encoder_graph_and_ltm():
     cfg = MASK_CONFIGS["full"]
     variables, net = variables_of(cfg), policy.MemoNavNet(cfg)
@@ -463,7 +458,6 @@ def test_gradient_reaches_visual_encoder_graph_and_ltm():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_real_initialisation():
     """init_params: zero LTM token, orthogonal LSTM and heads (actor gain 0.01), zero biases."""
     cfg = MASK_CONFIGS["full"]
@@ -586,7 +580,6 @@ def test_the_paper_configs_leave_goal_match_off(name):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_bearing_head_adds_only_its_own_parameters_and_leaves_the_policy_unchanged():
     paper, bearing = small("memonav"), small("memonav", bearing_head=True)
     plain, headed = variables_of(paper), variables_of(bearing)

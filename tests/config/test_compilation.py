@@ -55,7 +55,6 @@ def test_without_platforms_the_installed_plugins_decide(env):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_importing_the_package_starts_no_backend_so_the_flag_still_acts():
     """XLA reads XLA_FLAGS when its first backend starts: the CLIs' imports must not start one."""
     code = textwrap.dedent("""

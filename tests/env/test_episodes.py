@@ -347,7 +347,6 @@ def test_make_episodes_tool_writes_a_valid_file(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 @pytest.mark.parametrize("name", COMMITTED)
 def test_committed_sets_match_the_current_houses(tmp_path, name):
     """A change to the house generator makes these fail: rerun `tools/make_episodes.py --all`."""

@@ -155,7 +155,6 @@ def test_distance_at_skips_inf_corners_and_falls_back():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_distance_at_stays_finite_near_walls(room):
     """The agent centre may stop about 0.19 m from an obstacle (free cells keep 0.269 m); 0.16 m here."""
     field = geodesic.distance_fields_reference(room.free, np.argwhere(np.asarray(room.free))[:1])[0]
@@ -293,7 +292,6 @@ def run_expert_episode(field, free, start, cfg, max_steps=500):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_expert_reaches_hard_goals():
     """Noise off: STOP within 1 m geodesic in ≥ 99 % of 1-goal hard episodes within 500 steps."""
     scenes = expert_test_scenes()

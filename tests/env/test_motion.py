@@ -93,7 +93,6 @@ def random_rollout(template):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_random_actions_never_penetrate_or_leave_the_house(random_rollout):
     bank, traj, _, depth, _ = random_rollout
     assert np.isfinite(traj).all()
@@ -105,7 +104,6 @@ def test_random_actions_never_penetrate_or_leave_the_house(random_rollout):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_random_actions_move_as_commanded(random_rollout):
     _, traj, actions, depth, _ = random_rollout
     step = np.linalg.norm(np.diff(traj[..., :2], axis=0), axis=-1)
@@ -122,7 +120,6 @@ def test_random_actions_move_as_commanded(random_rollout):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_nearest_boxes_physics_equals_all_boxes(template, random_rollout):
     """One forward move from N_ENVS recorded states in contact, culled (default) vs all boxes."""
     assert CFG.nearest_boxes is not None and CFG.nearest_boxes < NUM_BOXES - FIRST_OBJECT_SLOT
@@ -189,7 +186,6 @@ def scripted_rollout(template):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_head_on_wall_stops_the_agent(scripted_rollout):
     bank, traj = scripted_rollout
     y = traj[:, HEAD_ON, 1]
@@ -202,7 +198,6 @@ def test_head_on_wall_stops_the_agent(scripted_rollout):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_walking_into_a_wall_at_45_degrees_slides_along_it(scripted_rollout):
     _, traj = scripted_rollout
     x, y = traj[:, SLIDE, 0], traj[:, SLIDE, 1]
@@ -215,7 +210,6 @@ def test_walking_into_a_wall_at_45_degrees_slides_along_it(scripted_rollout):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_low_box_corner_is_not_walked_through(scripted_rollout):
     bank, traj = scripted_rollout
     low_box_scene = jax.tree_util.tree_map(lambda a: a[LOW_BOX], bank)
@@ -225,7 +219,6 @@ def test_low_box_corner_is_not_walked_through(scripted_rollout):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_pushing_into_a_wedge_does_not_creep_in(scripted_rollout):
     bank, traj = scripted_rollout
     depth = np.asarray(batched_penetration(bank, jnp.asarray(traj)))[:, WEDGES]
@@ -237,7 +230,6 @@ def test_pushing_into_a_wedge_does_not_creep_in(scripted_rollout):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_free_space_forward_is_exact(scripted_rollout):
     _, traj = scripted_rollout
     start, after = traj[0, FREE_SPACE], traj[1, FREE_SPACE]
@@ -247,7 +239,6 @@ def test_free_space_forward_is_exact(scripted_rollout):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_turns_are_exact_and_wrapped(scripted_rollout):
     _, traj = scripted_rollout
     k = np.arange(N_STEPS + 1)
@@ -260,7 +251,6 @@ def test_turns_are_exact_and_wrapped(scripted_rollout):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_stop_keeps_the_pose(scripted_rollout):
     _, traj = scripted_rollout
     np.testing.assert_array_equal(traj[:, STOPPING], np.broadcast_to(traj[0, STOPPING], (N_STEPS + 1, 3)))
@@ -269,7 +259,6 @@ def test_stop_keeps_the_pose(scripted_rollout):
 # ---------------------------------------------------------------- noise
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_noisy_actions_match_the_configured_statistics(template):
     cfg = dataclasses.replace(CFG, noise=True)
     n = 600

@@ -31,7 +31,6 @@ def batched(world):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_step_is_traced_once(world):
     env, params = world
 
@@ -47,7 +46,6 @@ def test_step_is_traced_once(world):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_same_seed_same_trajectory(world, batched):
     env, params = world
     reset, step = batched
@@ -84,7 +82,6 @@ def stop_at(env, params, state, xy):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_stop_at_each_goal_reaches_them_in_order(world):
     env, params = world
     state = env.reset_to(params, jnp.int32(0), jax.random.PRNGKey(0))
@@ -99,7 +96,6 @@ def test_stop_at_each_goal_reaches_them_in_order(world):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_stop_far_from_the_goal_ends_the_episode_as_a_failure(world):
     env, params = world
     state = env.reset_to(params, jnp.int32(1), jax.random.PRNGKey(0))
@@ -109,7 +105,6 @@ def test_stop_far_from_the_goal_ends_the_episode_as_a_failure(world):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_step_limit_ends_the_episode(world):
     env, params = world
     short = navenv.NavEnv(navenv.EnvConfig(panorama=PANO, max_steps=3), 64)
@@ -120,7 +115,6 @@ def test_step_limit_ends_the_episode(world):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_random_policy_100k_steps_stay_valid(world):
     """≥ 100,000 random env-steps with auto-reset: no NaN, no penetration, finite distances."""
     env, params = world

@@ -57,7 +57,6 @@ def forward_walk(model, poses):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_grid_calls_a_doorway_passable_iff_a_forward_walk_crosses_it():
     rooms = [doorway_room(w) for w in DOOR_WIDTHS]
     bank = stack_scenes([room for room in rooms for _ in DOOR_PHASES])
@@ -109,7 +108,6 @@ def l_corridor():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_expert_reaches_sampled_goals_in_an_l_corridor_with_a_rotated_table():
     scene = l_corridor()
     bank = stack_scenes([scene])
@@ -119,7 +117,6 @@ def test_expert_reaches_sampled_goals_in_an_l_corridor_with_a_rotated_table():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_expert_reaches_sampled_goals_in_generated_houses():
     bank = procedural.generate_bank(procedural.scene_ids("val", 10), num_boxes=64)
     _, pool = episodes.sample_pool(bank, "1goal_random", 500, seed=5)

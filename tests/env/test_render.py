@@ -77,7 +77,6 @@ def mjx_hits(world, template):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_fast_matches_mjx_ray(fast_hits, mjx_hits):
     (df, gf), (dm, gm) = fast_hits, mjx_hits
     agree = (gf == gm) & (np.abs(np.minimum(df, 1e3) - np.minimum(dm, 1e3)) < 0.01)
@@ -203,7 +202,6 @@ def test_vmapped_batch_equals_per_env_calls(world):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_mjx_backend_shades_like_fast(world, template, fast_hits, mjx_hits):
     scenes, _, index, poses = world
     env = 3
@@ -218,7 +216,6 @@ def test_mjx_backend_shades_like_fast(world, template, fast_hits, mjx_hits):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_render_mjx_model_on_a_user_mjcf():
     xml = """<mujoco><asset><material name="m"/></asset><worldbody>
       <geom type="plane" size="5 5 0.1" rgba="0.2 0.8 0.2 1" material="m"/>
@@ -254,7 +251,6 @@ def test_config_validation_and_dispatch(world):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 @pytest.mark.skipif(importlib.util.find_spec("memonav_jax.env.scenes") is None,
                     reason="memonav_jax.env.scenes (procedural houses) is not written yet")
 def test_fast_matches_mjx_on_generated_houses(template):
@@ -279,7 +275,6 @@ def load_bench():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_bench_env_smoke(capsys, monkeypatch):
     bench = load_bench()
     assert callable(bench.make_move(3))

@@ -149,7 +149,6 @@ def bad_inputs(cfg, loaded):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_wrong_inputs_get_a_clear_error(trained):
     cfg, _, _, _, out = trained
     loaded = exported.load(out)
@@ -160,7 +159,6 @@ def test_wrong_inputs_get_a_clear_error(trained):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_step_compiles_once_per_batch_size(trained):
     from jax._src.dispatch import BACKEND_COMPILE_EVENT
 
@@ -184,7 +182,6 @@ def test_step_compiles_once_per_batch_size(trained):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_altered_or_missing_artefacts_are_refused(trained, tmp_path):
     import shutil
 

@@ -51,7 +51,6 @@ def stopping(setup):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_shapes(setup):
     traj, cfg = setup["walking"], setup["cfg"]
     t, e, m, d = MAX_STEPS, len(IDS), cfg.agent.capacity, cfg.agent.embed_dim
@@ -66,7 +65,6 @@ def test_shapes(setup):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_memory_invariants(setup):
     traj = setup["walking"]
     assert not np.any(traj.forgotten & ~traj.valid), "forgotten must be a subset of valid"
@@ -78,7 +76,6 @@ def test_memory_invariants(setup):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_forgetting_recorded_after_the_update(setup):
     traj = setup["walking"]
     nodes, forgotten = traj.valid.sum(-1), traj.forgotten.sum(-1)
@@ -87,7 +84,6 @@ def test_forgetting_recorded_after_the_update(setup):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_attention_is_zero_on_masked_slots(setup):
     traj = setup["walking"]
     att = traj.goal_attention
@@ -113,7 +109,6 @@ def reference_node_xy(traj) -> np.ndarray:
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_node_positions_match_reference(setup):
     traj = setup["walking"]
     np.testing.assert_allclose(traj.node_xy, reference_node_xy(traj), rtol=0, atol=1e-6)
@@ -123,7 +118,6 @@ def test_node_positions_match_reference(setup):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_done_latch_and_lengths(setup, stopping):
     walking = setup["walking"]
     for traj in (walking, stopping):
@@ -139,7 +133,6 @@ def test_done_latch_and_lengths(setup, stopping):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_same_key_same_record(setup):
     again = setup["record"](with_stop_bias(setup["variables"], -30.0))
     for field in ("pose", "action", "valid", "forgotten", "node_xy", "ltm"):
@@ -147,7 +140,6 @@ def test_same_key_same_record(setup):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_views_are_the_env_observations(setup):
     traj, env, params = setup["walking"], setup["env"], setup["params"]
     rgb, goal_rgb = trajectory.views_at(env, params, traj, 1, [0, 5, 7])  # padded to 4 inside, sliced back
@@ -161,7 +153,6 @@ def test_views_are_the_env_observations(setup):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 @pytest.mark.parametrize("ids, message", [
     (np.array([0, 3]), "outside the pool of 3"),
     (np.array([[0]]), "1-D"),
@@ -175,7 +166,6 @@ def test_bad_episode_ids(setup, ids, message):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_bad_flags(setup):
     args = (setup["actor"], setup["variables"], setup["loc"], setup["params"], IDS, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="greedy"):

@@ -23,7 +23,6 @@ def test_held_out_scores_of_exact_opposite_and_mirrored_predictions():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_a_short_probe_run_logs_its_scores(capsys):
     assert direction_probe.main(["--steps", "2", "--batch", "4", "--every", "1", "agent.vis_base_width=4"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]

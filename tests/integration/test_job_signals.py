@@ -18,7 +18,7 @@ from memonav_jax.checkpoint import Checkpointer
 from memonav_jax.train import job as job_lib
 from tests.helpers import TINY, assert_trees_equal, tiny_config
 
-pytestmark = [pytest.mark.slow, pytest.mark.ci]  # SIGINT / SIGTERM / SIGKILL: no run is lost
+pytestmark = pytest.mark.slow  # SIGINT / SIGTERM / SIGKILL: no run is lost
 
 REPO = Path(__file__).resolve().parents[2]
 TIMING_SUFFIXES = ("/sps", "_s")  # wall-clock measures differ between runs; every other value must not

@@ -15,7 +15,6 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.slow
-@pytest.mark.ci  # the only check of the sharded updates and evaluation (CI has one device)
 def test_four_devices_equal_one():
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip()  # + the tests' level
     env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu",

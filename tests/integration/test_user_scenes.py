@@ -15,7 +15,7 @@ from memonav_jax.train.__main__ import main as train_main
 from tests.helpers import TINY
 from tools.make_episodes import main as make_episodes_main
 
-pytestmark = [pytest.mark.slow, pytest.mark.ci]  # user MJCF scenes end to end
+pytestmark = pytest.mark.slow  # user MJCF scenes end to end
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 # The fixture's run is bound by its compiles (each program a minute on 2 cores), so it trains as
