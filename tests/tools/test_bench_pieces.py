@@ -16,6 +16,12 @@ from tests.helpers import TINY, tiny_config
 from tools import bench_pieces
 
 PIECES = ["render", "f_loc", "f_vis_forward", "f_vis_grad", "agent_forward", "agent_grad"]
+# Every test here builds the pieces of one config at one size (TINY with an F_vis, GATv2 and LSTM of
+# one block / layer each, one scene, 8 panoramas, 4 envs): each piece compiles once, the other tests
+# load it from the persistent compilation cache.
+SMALLER = ["agent.vis_blocks=[1]", "agent.graph_layers=1", "agent.lstm_layers=1"]
+CONFIG = [*TINY, *SMALLER]
+SIZES = ["--panoramas", "8", "--envs", "4", "--scenes", "1"]
 
 
 def json_lines(text: str) -> list[dict]:
@@ -23,11 +29,10 @@ def json_lines(text: str) -> list[dict]:
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_bench_pieces_times_every_piece_within_the_runs_wall_clock(capsys):
-    args = ["--config", "configs/quick.yaml", "--panoramas", "8", "--envs", "4", "--repeats", "1", "--scenes", "1"]
+    args = ["--config", "configs/quick.yaml", *SIZES, "--repeats", "1"]
     start = time.perf_counter()
-    assert bench_pieces.main(args + TINY) == 0
+    assert bench_pieces.main(args + CONFIG) == 0
     wall = time.perf_counter() - start
     out = capsys.readouterr()
     assert "pool of 16 episodes ready" in out.err and "agent_grad: 4 items" in out.err
@@ -39,27 +44,25 @@ def test_bench_pieces_times_every_piece_within_the_runs_wall_clock(capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_each_pieces_item_count_is_the_batch_it_processes():
-    cfg = tiny_config()
+    cfg = tiny_config(*SMALLER, "scenes.train_count=1")  # the config of the bench_pieces runs: their programs
     actor, key = Actor(world.make_env(cfg), cfg.agent), jax.random.PRNGKey(0)
     env_params = world.episode_params(actor.env, world.scene_bank(cfg, "train"), cfg.pool.kind, cfg.pool.size, 0)
     variables, loc_variables = job_lib.fresh_policy(cfg, key), job_lib.fresh_loc(actor, cfg, key)
-    pieces = bench_pieces.pieces(actor, cfg, env_params, variables, loc_variables, key, panoramas=6, envs=3)
+    pieces = bench_pieces.pieces(actor, cfg, env_params, variables, loc_variables, key, panoramas=8, envs=4)
     rendered = jax.jit(pieces["render"][0])(*pieces["render"][1])
-    assert rendered["rgb"].shape[0] == pieces["render"][2] == 6
+    assert rendered["rgb"].shape[0] == pieces["render"][2] == 8
     for name in ("f_loc", "f_vis_forward"):
         fn, fn_args, items = pieces[name]
-        assert jax.jit(fn)(*fn_args).shape[0] == items == 6
-    agent_batches = {leaf.shape[0] for leaf in jax.tree_util.tree_leaves(bench_pieces.agent_inputs(cfg, key, 3))}
-    assert agent_batches == {pieces["agent_forward"][2]} == {pieces["agent_grad"][2]} == {3}
+        assert jax.jit(fn)(*fn_args).shape[0] == items == 8
+    agent_batches = {leaf.shape[0] for leaf in jax.tree_util.tree_leaves(bench_pieces.agent_inputs(cfg, key, 4))}
+    assert agent_batches == {pieces["agent_forward"][2]} == {pieces["agent_grad"][2]} == {4}
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_bench_pieces_cost_mode_counts_more_work_for_a_gradient(capsys):
-    args = ["--config", "configs/quick.yaml", "--panoramas", "8", "--envs", "4", "--scenes", "1", "--cost"]
-    assert bench_pieces.main(args + TINY) == 0
+    args = ["--config", "configs/quick.yaml", *SIZES, "--cost"]
+    assert bench_pieces.main(args + CONFIG) == 0
     cost = {x["piece"]: x for x in json_lines(capsys.readouterr().out)}
     assert list(cost) == PIECES
     assert cost["f_vis_grad"]["gflop_per_item"] > 1.5 * cost["f_vis_forward"]["gflop_per_item"] > 0

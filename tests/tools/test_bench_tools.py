@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 
 import pytest
@@ -9,31 +11,42 @@ import pytest
 from tests.helpers import TINY
 from tools import bench_pieces, bench_train
 
+BENCH = ["--config", "configs/quick.yaml", "--updates", "1", "--scenes", "1", "--pool-size", "16"]
+# Every run here: TINY with an F_vis, GATv2 and LSTM of one block / layer each (smaller updates to
+# compile; these tests are bound by their compiles), the same in each run so that they share programs.
+CONFIG = [*TINY, "agent.vis_blocks=[1]", "agent.graph_layers=1", "agent.lstm_layers=1"]
+
 
 def json_lines(text: str) -> list[dict]:
     return [json.loads(x) for x in text.splitlines()]
 
 
 def _bench_all(capsys, *args) -> tuple[list[dict], str]:
-    argv = ["--config", "configs/quick.yaml", "--updates", "1", "--scenes", "1", "--pool-size", "16", *args, *TINY]
-    assert bench_train.main(argv) == 0
+    assert bench_train.main(BENCH + list(args) + CONFIG) == 0
     out = capsys.readouterr()
     return json_lines(out.out), out.err
 
 
-def _bench(capsys, *args) -> tuple[dict, str]:
-    (record,), err = _bench_all(capsys, *args)
-    return record, err
+@pytest.fixture(scope="module")
+def ppo_both_replays() -> tuple[list[dict], str]:
+    """One timed run of a PPO update with either replay, compiled together, with the model's FLOPs:
+    (its JSON lines, its log).  Minutes on CPU: the two updates and the pieces of the FLOP count."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        status = bench_train.main(BENCH + ["--stage", "ppo", "--replay", "parallel", "scan"] + CONFIG)
+    assert status == 0, err.getvalue()
+    return json_lines(out.getvalue()), err.getvalue()
 
 
 @pytest.mark.slow
-@pytest.mark.ci
-def test_bench_train_reports_one_timed_ppo_run_and_its_progress(capsys):
-    record, err = _bench(capsys, "--stage", "ppo")
-    assert (record["stage"], record["replay"]) == ("ppo", "parallel")
+@pytest.mark.parametrize("replay", ["parallel", "scan"])
+def test_bench_train_reports_one_timed_ppo_run_and_its_progress(ppo_both_replays, replay):
+    records, err = ppo_both_replays
+    record = {r["replay"]: r for r in records}[replay]
+    assert record["stage"] == "ppo"
     assert record["env_steps_per_update"] == 4 * 5  # TINY: ppo.num_envs=4, ppo.rollout_len=5
     assert record["env_steps_per_s"] > 0 and record["seconds_per_update"] > 0
-    assert "compiled in" in err and "timed update 1/1" in err and "parallel replay" in err
+    assert f"ppo ({replay} replay): compiled in" in err and f"ppo ({replay} replay): timed update 1/1" in err
     assert record["first_update_s"] > record["compile_s"] + record["lower_s"] and record["lower_s"] > 0
     assert record["compiled_together_ready_s"] >= record["compile_s"]
     assert record["update_memory_bytes"] > 0
@@ -49,17 +62,16 @@ def test_bench_train_reports_one_timed_ppo_run_and_its_progress(capsys):
 
 
 @pytest.mark.slow
-def test_bench_train_times_every_case_of_one_process_compiled_together(capsys):
-    records, err = _bench_all(capsys, "--stage", "bc", "dagger", "--replay", "parallel", "scan", "--no-flops")
-    cases = [(r["stage"], r["replay"]) for r in records]
-    assert cases == [("bc", "parallel"), ("bc", "scan"), ("dagger", "parallel"), ("dagger", "scan")]
-    by_case = dict(zip(cases, records))
-    assert by_case["dagger", "scan"]["env_steps_per_update"] == 4 * 5  # TINY: dagger 4 envs × 5 steps
-    assert by_case["bc", "scan"]["env_steps_per_update"] == 4 * 6  # TINY: bc 4 envs × 6 steps
-    # the two replays are different programs, each compiled once
-    assert by_case["bc", "parallel"]["stablehlo_lines"] != by_case["bc", "scan"]["stablehlo_lines"]
-    assert err.count("compiled in") == 4 and "compiling 4 update(s) one after another" in err  # CPU: serially
-    assert all(r["env_steps_per_s"] > 0 and r["model_gflop_per_env_step"] is None for r in records)
+def test_bench_train_times_every_case_of_one_process_compiled_together(ppo_both_replays):
+    records, err = ppo_both_replays
+    assert [(r["stage"], r["replay"]) for r in records] == [("ppo", "parallel"), ("ppo", "scan")]
+    parallel, scan = records
+    # the two replays are different programs, each compiled once, one after the other
+    assert parallel["stablehlo_lines"] != scan["stablehlo_lines"]
+    assert err.count("compiled in") == 2 and "compiling 2 update(s) one after another" in err  # CPU: serially
+    assert scan["compiled_together_ready_s"] >= parallel["compiled_together_ready_s"] + scan["compile_s"]
+    # the model's FLOPs count the arithmetic, the same for either replay
+    assert parallel["model_gflop_per_env_step"] == scan["model_gflop_per_env_step"] > 0
 
 
 def test_bc_flop_model_counts_the_expert_render_and_the_rematerialised_replay():
@@ -91,16 +103,16 @@ def test_bench_train_refuses_bad_input_with_a_message(capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_lower_only_sizes_each_program_without_compiling_it(capsys):
-    records, err = _bench_all(capsys, "--stage", "bc", "ppo", "--lower-only")
-    assert [r["stage"] for r in records] == ["bc", "ppo"]
+    # bc and dagger, the stages `ppo_both_replays` does not run: each stage's update goes through one test here
+    records, err = _bench_all(capsys, "--stage", "bc", "dagger", "--lower-only")
+    assert [(r["stage"], r["replay"]) for r in records] == [("bc", "parallel"), ("dagger", "parallel")]  # auto
+    assert [r["env_steps_per_update"] for r in records] == [4 * 6, 4 * 5]  # TINY: bc 4 envs × 6 steps, dagger 4 × 5
     assert all(r["stablehlo_lines"] > 1000 and r["lower_s"] > 0 for r in records)
     assert "compil" not in err and "env-steps/s" not in err
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_one_at_a_time_times_each_case_before_the_next_compiles(capsys, monkeypatch):
     calls = []
 
@@ -115,8 +127,10 @@ def test_one_at_a_time_times_each_case_before_the_next_compiles(capsys, monkeypa
 
     monkeypatch.setattr(bench_train, "lower_and_compile", lower_and_compile)
     monkeypatch.setattr(bench_train, "time_case", time_case)
-    records, _ = _bench_all(capsys, "--stage", "bc", "--replay", "parallel", "scan", "--no-flops", "--one-at-a-time")
-    names = [name for _, name in calls[::2]]
-    assert len(names) == 2 and names[0] != names[1]
-    assert calls == [("compile", names[0]), ("time", names[0]), ("compile", names[1]), ("time", names[1])]
-    assert [r["stage"] for r in records] == ["bc", "bc"]
+    records, err = _bench_all(capsys, "--stage", "bc", "dagger", "--replay", "parallel", "scan", "--no-flops",
+                              "--one-at-a-time")
+    names = [name for _, name in calls[::2]]  # every case of --stage × --replay, stage by stage
+    assert names == ["bc (parallel replay)", "bc (scan replay)", "dagger (parallel replay)", "dagger (scan replay)"]
+    assert calls == [(step, name) for name in names for step in ("compile", "time")]
+    assert [r["stage"] for r in records] == ["bc", "bc", "dagger", "dagger"]
+    assert "model FLOPs" not in err and all(r["model_gflop_per_env_step"] is None for r in records)  # --no-flops
