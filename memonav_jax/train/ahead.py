@@ -8,6 +8,11 @@ background thread; `AheadCompiler.take` hands the stage its compiled executable,
 if it is not ready yet.  Where the executable cannot take the stage's arguments (another shape,
 dtype or sharding than the one it was compiled for) or its compilation failed, the stage falls
 back to the jitted function, which compiles as before, and a warning says so.
+
+On XLA:CPU a compile on one thread beside a persistent-cache write (or another compile) on a
+second has crashed the process with SIGSEGV, so there `one_compile_at_a_time` makes every
+compilation of the process take one lock: the ahead thread still compiles while the stage runs,
+but never while the main thread compiles.
 """
 
 from __future__ import annotations
@@ -24,6 +29,41 @@ from typing import Any
 def default_workers() -> int:
     """Compile threads: one per four host cores, between 1 and 3 (XLA's compiler threads share them)."""
     return max(1, min(3, (os.cpu_count() or 1) // 4))
+
+
+_COMPILE_LOCK = threading.RLock()
+
+
+def one_compile_at_a_time() -> bool:
+    """Makes the process's XLA compilations (and their persistent-cache reads and writes) take one
+    lock, where JAX's backend is the CPU.  Idempotent.  -> whether compiles are serialised (False on
+    an accelerator, or where this JAX has no `compile_or_get_cached` to wrap)."""
+    import jax
+    from jax._src import compiler
+
+    if jax.default_backend() != "cpu":
+        return False
+    compile_fn = getattr(compiler, "compile_or_get_cached", None)
+    if compile_fn is None:
+        return False
+    if getattr(compile_fn, "_memonav_serialised", False):
+        return True
+
+    def serialised(*args, **kwargs):
+        with _COMPILE_LOCK:
+            return compile_fn(*args, **kwargs)
+
+    serialised._memonav_serialised = True
+    compiler.compile_or_get_cached = serialised
+    return True
+
+
+def safe_to_compile_ahead() -> bool:
+    """Whether programs may compile on a thread beside the main thread's: on an accelerator always;
+    on the CPU once `one_compile_at_a_time` holds."""
+    import jax
+
+    return one_compile_at_a_time() or jax.default_backend() != "cpu"
 
 
 def warn(message: str) -> None:

@@ -31,7 +31,7 @@ from memonav_jax.checkpoint import Checkpointer, CheckpointError
 from memonav_jax.config import Config
 from memonav_jax.evaluate.batch import evaluate_pool
 from memonav_jax.train import bc, dagger, direction, ppo, pretrain
-from memonav_jax.train.ahead import AheadCompiler
+from memonav_jax.train.ahead import AheadCompiler, safe_to_compile_ahead
 from memonav_jax.train.logging import RunLogger, progress_bar, short_postfix
 from memonav_jax.train.plan import plan_lines, scene_generation_note
 from memonav_jax.train.state import TrainState, all_finite, new_train_state
@@ -596,7 +596,7 @@ def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: boo
         try:
             k_pol, k_loc = jax.random.split(jax.random.fold_in(job.key, 0))
             variables, loc_variables = fresh_policy(cfg, k_pol), fresh_loc(job.actor, cfg, k_loc)
-            if cfg.run.compile_ahead and job.mesh.size == 1:  # shardings are not known ahead
+            if cfg.run.compile_ahead and job.mesh.size == 1 and safe_to_compile_ahead():  # shardings are not known ahead
                 job.ahead = AheadCompiler()
                 for stage in cfg.run.stages:
                     if stage in POLICY_STAGES and not job.skip(stage):

@@ -78,3 +78,34 @@ def test_programs_compile_in_submission_order_and_close_cancels_what_has_not_sta
     for thread in ahead._threads:
         thread.join(10)
     assert started == ["bc"] and ahead.pending() == ()
+
+
+def test_cpu_compiles_of_two_threads_never_overlap(monkeypatch):
+    from jax._src import compiler
+
+    from memonav_jax.train import ahead
+
+    passed, running, most = compiler.compile_or_get_cached, [0], [0]
+
+    def watched(*args, **kwargs):
+        running[0] += 1
+        most[0] = max(most[0], running[0])
+        try:
+            threading.Event().wait(0.05)  # long enough for another thread to come in
+            return passed(*args, **kwargs)
+        finally:
+            running[0] -= 1
+
+    monkeypatch.setattr(compiler, "compile_or_get_cached", watched)
+    assert ahead.one_compile_at_a_time() and ahead.one_compile_at_a_time() and ahead.safe_to_compile_ahead()
+    assert compiler.compile_or_get_cached is not watched  # wrapped once, not twice
+
+    def compile_one(i):
+        jax.jit(lambda x: x * i + i).lower(jax.ShapeDtypeStruct((i + 2,), jnp.float32)).compile()
+
+    threads = [threading.Thread(target=compile_one, args=(i,)) for i in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert most[0] == 1
