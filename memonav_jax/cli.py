@@ -55,7 +55,7 @@ def entry_point(main: Callable[..., int]) -> Callable[..., int]:
 
     Before ``main`` runs, XLA's slow-compile alarms are turned into one warning line each
     (`memonav_jax.xla_log.quiet_compile_alarms`; ``MEMONAV_XLA_ALARMS=1`` keeps XLA's raw log), and
-    on a CPU-only host XLA's LLVM backend is set to a lighter level (`compilation.lighter_cpu_codegen`).
+    on a CPU-only host XLA's CPU code generation is made lighter (`compilation.lighter_cpu_codegen`).
     """
 
     @functools.wraps(main)

@@ -18,19 +18,24 @@ def env(monkeypatch):
     return monkeypatch
 
 
-def test_cpu_platform_gets_the_lighter_level_added_to_the_users_flags(env):
+def test_cpu_platform_gets_the_lighter_codegen_added_to_the_users_flags(env):
     env.setenv("JAX_PLATFORMS", "cpu")
     env.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
     assert compilation.lighter_cpu_codegen()
     assert os.environ["XLA_FLAGS"] == ("--xla_force_host_platform_device_count=4 "
-                                       f"--xla_backend_optimization_level={compilation.CPU_LLVM_LEVEL}")
+                                       f"--xla_backend_optimization_level={compilation.CPU_LLVM_LEVEL} "
+                                       "--xla_cpu_use_fusion_emitters=false")
+    assert not compilation.lighter_cpu_codegen()  # twice adds nothing
 
 
-def test_a_level_the_user_set_is_kept(env):
+def test_the_flags_the_user_set_are_kept(env):
     env.setenv("JAX_PLATFORMS", "cpu")
     env.setenv("XLA_FLAGS", "--xla_backend_optimization_level=3")
+    assert compilation.lighter_cpu_codegen()
+    assert os.environ["XLA_FLAGS"] == "--xla_backend_optimization_level=3 --xla_cpu_use_fusion_emitters=false"
+    env.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true --xla_backend_optimization_level=2")
     assert not compilation.lighter_cpu_codegen()
-    assert os.environ["XLA_FLAGS"] == "--xla_backend_optimization_level=3"
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true --xla_backend_optimization_level=2"
 
 
 @pytest.mark.parametrize("platforms", ["cuda", "cuda,cpu", "tpu"])
