@@ -13,7 +13,7 @@ TINY = [
     "pool.kind=1goal_easy", "pool.size=16", "pool.refresh_every=100",
     "agent.embed_dim=16", "agent.hidden=16", "agent.capacity=8", "agent.vis_base_width=4",
     "agent.loc_base_width=4", "agent.ffn=16", "agent.heads=2", "agent.action_embed=4",
-    "agent.max_degree=3", "agent.vis_blocks=[1,1,1,1]",
+    "agent.max_degree=3", "agent.vis_blocks=[1]", "agent.graph_layers=1", "agent.lstm_layers=1",
     "pretrain.steps=2", "pretrain.batch=8", "pretrain.eval_every=2", "pretrain.eval_queries=8",
     "bc.updates=2", "bc.num_envs=4", "bc.clip_len=6",
     "dagger.updates=2", "dagger.num_envs=4", "dagger.rollout_len=5", "dagger.beta_updates=2",
@@ -24,7 +24,9 @@ TINY = [
 
 
 def tiny_config(*overrides: str):
-    """The smallest config that exercises every stage (8×32 panoramas, one 4 m room)."""
+    """The smallest config that exercises every stage (8×32 panoramas, one 4 m room, one F_vis stage,
+    one GATv2 and one LSTM layer: the tests are bound by XLA compiling their programs, and the
+    agent's tests stack the paper's layer counts)."""
     return load_config("configs/quick.yaml", TINY + list(overrides))
 
 

@@ -22,19 +22,15 @@ pytestmark = pytest.mark.slow  # SIGINT / SIGTERM / SIGKILL: no run is lost
 
 REPO = Path(__file__).resolve().parents[2]
 TIMING_SUFFIXES = ("/sps", "_s")  # wall-clock measures differ between runs; every other value must not
-# Every run here, in this process and in the subprocesses, adds these to TINY: an F_vis, GATv2 and
-# LSTM of one block / layer each compile to smaller update programs (these tests are bound by their
-# compiles), and one agent for all of them lets a program compiled by one test (into the shared
-# compilation cache) be a cache hit in the later ones.
-SMALLER = ("agent.vis_blocks=[1]", "agent.graph_layers=1", "agent.lstm_layers=1")
+
 
 
 def start_training(run_dir: Path, *overrides: str) -> subprocess.Popen:
-    """`python -m memonav_jax.train` on the tiny config with SMALLER, sharing the tests' compilation
-    cache; its stdout and stderr go to files beside `run_dir` (a pipe nobody reads would block it)."""
+    """`python -m memonav_jax.train` on the tiny config, sharing the tests' compilation cache (one
+    agent for every run here, so that a program one test compiles is a cache hit in the later ones); its stdout and stderr go to files beside `run_dir` (a pipe nobody reads would block it)."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir)
     command = [sys.executable, "-m", "memonav_jax.train", "--config", "configs/quick.yaml", "--run-dir", str(run_dir),
-               "--no-tensorboard", *TINY, *SMALLER, *overrides]
+               "--no-tensorboard", *TINY, *overrides]
     with open(f"{run_dir}.out", "w") as out, open(f"{run_dir}.err", "w") as err:
         return subprocess.Popen(command, cwd=REPO, env=env, stdout=out, stderr=err)
 
@@ -111,7 +107,7 @@ def comparable(record: dict) -> dict:
                                     ("run.stages=[bc,ppo]", "bc.updates=6", "ppo.updates=4")])
 def test_sigkill_mid_update_then_resume_reproduces_the_uninterrupted_run(tmp_path, stages):
     stages = (*stages, "run.checkpoint_every=2")
-    expected = job_lib.run(tiny_config(*SMALLER, *stages), tmp_path / "full", tensorboard=False)
+    expected = job_lib.run(tiny_config(*stages), tmp_path / "full", tensorboard=False)
     killed = tmp_path / "killed"
     process = start_training(killed, *stages)
     wait_for(lambda: latest_checkpoint(killed) is not None, process, "the first checkpoint")
@@ -119,7 +115,7 @@ def test_sigkill_mid_update_then_resume_reproduces_the_uninterrupted_run(tmp_pat
     process.wait(timeout=60)
     assert process.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert latest_checkpoint(killed) < 10
-    resumed = job_lib.run(tiny_config(*SMALLER, *stages), killed, resume=True, tensorboard=False)
+    resumed = job_lib.run(tiny_config(*stages), killed, resume=True, tensorboard=False)
     assert_trees_equal(resumed, expected)  # the policy and F_loc variables
     full, again = records(tmp_path / "full"), records(killed)
     assert [r["step"] for r in again] == [r["step"] for r in full] == list(range(1, 11))

@@ -41,7 +41,7 @@ def recipe_config(*overrides: str):
     (STOP 3×), then DAgger with β held at 0.25 or more and no critic term (its loss on unscaled
     returns undoes the BC policy).  F_vis has two stages, so an 8×32 panorama leaves a 1×4 map (four
     stages leave 1×1, a near global pool that loses the goal's direction: docs/RESULTS.md)."""
-    return tiny_config("agent.vis_blocks=[1,1]", "bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "bc.stop_weight=3.0",
+    return tiny_config("agent.vis_blocks=[1,1]", "agent.graph_layers=3", "agent.lstm_layers=2", "bc.num_envs=16", "bc.clip_len=24", "bc.lr=3e-3", "bc.stop_weight=3.0",
                        "dagger.num_envs=16", "dagger.rollout_len=24", "dagger.lr=3e-4", "dagger.beta_updates=50",
                        "dagger.beta_end=0.25", "dagger.value_coef=0.0", "dagger.noise=false", f"env.max_steps={EVAL_STEPS}",
                        "agent.dropout=0.0", *DIRECTION_VISION, *overrides)

@@ -21,10 +21,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 # The fixture's run is bound by its compiles (each program a minute on 2 cores), so it trains as
 # little as still makes a policy checkpoint on the MJCF scenes: one BC update (the expert's streams
 # and the imitation pool on those scenes, checkpointed; the evaluate tests act the policy in them),
-# no validation during training (a probe and an episode loop compiled for it alone), and an F_vis,
-# GATv2 and LSTM of one block / layer each (a smaller update program, the same code paths).
-SMALLEST_TRAINING = ["run.stages=[bc]", "bc.updates=1", "eval.every=0",
-                     "agent.vis_blocks=[1]", "agent.graph_layers=1", "agent.lstm_layers=1"]
+# and no validation during training (a probe and an episode loop compiled for it alone).
+SMALLEST_TRAINING = ["run.stages=[bc]", "bc.updates=1", "eval.every=0"]
 NUM_BOXES = 16
 ROOM = """<mujoco><worldbody>
   <geom type="plane" size="4 4 0.1" pos="2 2 0"/>

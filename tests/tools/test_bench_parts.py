@@ -20,9 +20,8 @@ from tools import bench_parts, timing
 
 PARTS = ["bc/expert_segment", "bc/replay_forward", "bc/replay_grad", "bc/update",
          "ppo/policy_segment", "ppo/minibatch_grad", "ppo/update"]
-# Every run here: TINY with an F_vis, GATv2 and LSTM of one block / layer each (smaller programs to
-# compile; these tests are bound by their compiles) and one scene, the same in each run.
-CONFIG = [*TINY, "agent.vis_blocks=[1]", "agent.graph_layers=1", "agent.lstm_layers=1"]
+# Every run here: TINY and one scene, the same in each run.
+CONFIG = list(TINY)
 
 
 class Run(NamedTuple):

@@ -16,11 +16,9 @@ from tests.helpers import TINY, tiny_config
 from tools import bench_pieces
 
 PIECES = ["render", "f_loc", "f_vis_forward", "f_vis_grad", "agent_forward", "agent_grad"]
-# Every test here builds the pieces of one config at one size (TINY with an F_vis, GATv2 and LSTM of
-# one block / layer each, one scene, 8 panoramas, 4 envs): each piece compiles once, the other tests
-# load it from the persistent compilation cache.
-SMALLER = ["agent.vis_blocks=[1]", "agent.graph_layers=1", "agent.lstm_layers=1"]
-CONFIG = [*TINY, *SMALLER]
+# Every test here builds the pieces of one config at one size (TINY, one scene, 8 panoramas, 4 envs):
+# each piece compiles once, the other tests load it from the persistent compilation cache.
+CONFIG = list(TINY)
 SIZES = ["--panoramas", "8", "--envs", "4", "--scenes", "1"]
 
 
@@ -45,7 +43,7 @@ def test_bench_pieces_times_every_piece_within_the_runs_wall_clock(capsys):
 
 @pytest.mark.slow
 def test_each_pieces_item_count_is_the_batch_it_processes():
-    cfg = tiny_config(*SMALLER, "scenes.train_count=1")  # the config of the bench_pieces runs: their programs
+    cfg = tiny_config("scenes.train_count=1")  # the config of the bench_pieces runs: their programs
     actor, key = Actor(world.make_env(cfg), cfg.agent), jax.random.PRNGKey(0)
     env_params = world.episode_params(actor.env, world.scene_bank(cfg, "train"), cfg.pool.kind, cfg.pool.size, 0)
     variables, loc_variables = job_lib.fresh_policy(cfg, key), job_lib.fresh_loc(actor, cfg, key)

@@ -12,9 +12,8 @@ from tests.helpers import TINY
 from tools import bench_pieces, bench_train
 
 BENCH = ["--config", "configs/quick.yaml", "--updates", "1", "--scenes", "1", "--pool-size", "16"]
-# Every run here: TINY with an F_vis, GATv2 and LSTM of one block / layer each (smaller updates to
-# compile; these tests are bound by their compiles), the same in each run so that they share programs.
-CONFIG = [*TINY, "agent.vis_blocks=[1]", "agent.graph_layers=1", "agent.lstm_layers=1"]
+# Every run here: TINY, the same in each run so that they share programs.
+CONFIG = list(TINY)
 
 
 def json_lines(text: str) -> list[dict]:

@@ -1,4 +1,10 @@
-"""F_vis pretraining on the goal's direction (train/direction.py)."""
+"""F_vis pretraining on the goal's direction (train/direction.py).
+
+The tests are bound by XLA compiling their programs on the CPU: the direction update and the
+held-out scores are jitted here exactly as `direction.pretrain_direction` jits them inside the
+job test (the same config, actor and pools: BC's first pool and the val pool), so the persistent
+compilation cache compiles each once for the module.
+"""
 
 from __future__ import annotations
 
@@ -10,13 +16,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from memonav_jax import world
-from memonav_jax.acting.actor import Actor
 from memonav_jax.env import geodesic
 from memonav_jax.env.scenes.scene import GRID_CELL
 from memonav_jax.train import direction, losses
 from memonav_jax.train import job as job_lib
 from tests.helpers import assert_finite_tree, tiny_config
+
+# the job test's config; the other tests use its env, agent and vis_pretrain settings
+JOB = ("run.stages=[bc]", "bc.updates=2", "run.checkpoint_every=1", "eval.every=0", "vis_pretrain.steps=2",
+       "vis_pretrain.batch=4", "vis_pretrain.head_width=8")
 
 
 def test_poses_fall_on_cells_where_the_goal_is_reachable():
@@ -33,35 +41,44 @@ def test_poses_fall_on_cells_where_the_goal_is_reachable():
 
 
 @pytest.fixture(scope="module")
-def setup():
-    cfg = tiny_config("vis_pretrain.batch=4", "vis_pretrain.head_width=8")
-    actor = Actor(world.make_env(cfg), cfg.agent)
-    params = world.episode_params(actor.env, world.scene_bank(cfg, "train"), cfg.pool.kind, 8, 0)
-    return cfg, actor, params, job_lib.fresh_policy(cfg, jax.random.PRNGKey(0))
+def setup(tmp_path_factory):
+    """The job's actor, BC's first pool (what the job pretrains on), the val pool (its held-out
+    episodes), fresh policy variables, and the direction programs jitted as the job jits them."""
+    cfg = tiny_config(*JOB)
+    job = job_lib.Job(cfg, tmp_path_factory.mktemp("pools"), tensorboard=False, quiet=True)
+    try:
+        actor, params, val = job.actor, job.first_pool("bc"), job.val_params()
+    finally:
+        job.logger.close()
+    vcfg = cfg.vis_pretrain
+    programs = SimpleNamespace(
+        update=jax.jit(lambda s: direction.direction_update(actor, vcfg, params, s)),
+        held_out=jax.jit(lambda s: direction.held_out_scores(actor, vcfg, s, val, jax.random.PRNGKey(0))),
+        views=jax.jit(lambda k: direction.sample_views(actor, val, k, vcfg.batch)))
+    return cfg, actor, params, val, job_lib.fresh_policy(cfg, jax.random.PRNGKey(0)), programs
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_the_labels_are_the_paths_direction_at_the_sampled_views(setup):
-    cfg, actor, params, _ = setup
-    key = jax.random.PRNGKey(3)
-    obs, offset = jax.jit(lambda k: direction.sample_views(actor, params, k, 6))(key)
-    assert obs.current.rgb.shape == (6, 8, 32, 3) and obs.goal.rgb.shape == (6, 8, 32, 3)
+    cfg, actor, _, val, _, programs = setup
+    key, batch = jax.random.PRNGKey(3), cfg.vis_pretrain.batch
+    obs, offset = programs.views(key)
+    assert obs.current.rgb.shape == (batch, 8, 32, 3) and obs.goal.rgb.shape == (batch, 8, 32, 3)
     k_episode, k_pose = jax.random.split(key)
-    episode = jax.random.randint(k_episode, (6,), 0, params.pool.goals.shape[0])
-    pose = direction.reachable_poses(params, episode, k_pose)
+    episode = jax.random.randint(k_episode, (batch,), 0, val.pool.goals.shape[0])
+    pose = jax.jit(direction.reachable_poses)(val, episode, k_pose)
     expert = geodesic.expert_for(actor.env.config.success_distance)
-    want = [geodesic.best_heading_offset(params.pool.fields[e, 0], p, expert) for e, p in zip(episode, pose)]
+    offset_at = jax.jit(lambda e, p: geodesic.best_heading_offset(val.pool.fields[e, 0], p, expert))
+    want = [offset_at(e, p) for e, p in zip(episode, pose)]  # one view at a time
     np.testing.assert_allclose(offset, want, atol=1e-6)
-    np.testing.assert_array_equal(obs.goal.rgb, params.goal_rgb[episode, 0])
+    np.testing.assert_array_equal(obs.goal.rgb, val.goal_rgb[episode, 0])
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_an_update_changes_f_vis_and_its_input_statistics_only(setup):
-    cfg, actor, params, variables = setup
+    cfg, actor, _, _, variables, programs = setup
     state = direction.new_state(actor, cfg.vis_pretrain, variables, jax.random.PRNGKey(1))
-    new, metrics = jax.jit(lambda s: direction.direction_update(actor, cfg.vis_pretrain, params, s))(state)
+    new, metrics = programs.update(state)
     assert_finite_tree(new.variables)
     assert 0.0 <= float(metrics["vis_pretrain/loss"]) <= 4.0 and int(new.step) == 1
     for collection in ("params", "batch_stats"):
@@ -72,7 +89,7 @@ def test_an_update_changes_f_vis_and_its_input_statistics_only(setup):
         assert changed == {"visual_encoder"}, collection
 
 
-@pytest.mark.slow  # compiles a BC update and the direction update
+@pytest.mark.slow  # compiles a BC update (the direction update and scores are cached by the tests above)
 def test_the_job_pretrains_f_vis_once_before_bc_and_not_on_resume(tmp_path, monkeypatch):
     calls, real = [], direction.pretrain_direction
 
@@ -85,8 +102,7 @@ def test_the_job_pretrains_f_vis_once_before_bc_and_not_on_resume(tmp_path, monk
         return out
 
     monkeypatch.setattr(job_lib.direction, "pretrain_direction", spy)
-    cfg = tiny_config("run.stages=[bc]", "bc.updates=2", "run.checkpoint_every=1", "vis_pretrain.steps=2",
-                      "vis_pretrain.batch=4", "vis_pretrain.head_width=8")
+    cfg = tiny_config(*JOB)
     assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=1) is None
     assert calls == [2]
     first = json.loads((tmp_path / "metrics.jsonl").read_text().splitlines()[0])  # BC's first record
@@ -99,14 +115,12 @@ def test_the_job_pretrains_f_vis_once_before_bc_and_not_on_resume(tmp_path, monk
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_held_out_scores_are_the_heads_scores_on_the_views_of_the_given_episodes(setup):
-    cfg, actor, params, variables = setup
+    cfg, actor, _, _, variables, programs = setup
     state = direction.new_state(actor, cfg.vis_pretrain, variables, jax.random.PRNGKey(1))
-    key = jax.random.PRNGKey(5)
-    scores = direction.held_out_scores(actor, cfg.vis_pretrain, state, params, key)
-    obs, offset = direction.sample_views(actor, params, key, cfg.vis_pretrain.batch)
-    pred = direction.predict(actor, cfg.vis_pretrain, state.variables, state.head, obs)
+    scores = programs.held_out(state)  # on the val pool's views of key 0
+    obs, offset = programs.views(jax.random.PRNGKey(0))
+    pred = jax.jit(lambda s, o: direction.predict(actor, cfg.vis_pretrain, s.variables, s.head, o))(state, obs)
     error = np.degrees(np.abs(np.angle(np.exp(1j * (np.arctan2(pred[:, 1], pred[:, 0]) - offset)))))
     np.testing.assert_allclose(scores["vis_pretrain/val_within_45deg"], np.mean(error < 45.0))
     np.testing.assert_allclose(scores["vis_pretrain/val_loss"], float(losses.bearing_loss(pred, offset)), rtol=1e-6)

@@ -1,9 +1,18 @@
 """Imitation data and DAgger: random-phase clips, expert labels on learner states, β = 1 ≡ BC,
-goal-yaw augmentation, the imitation pool kind, the expert's STOP radius, PPO's take-over options."""
+goal-yaw augmentation, the imitation pool kind, the expert's STOP radius, PPO's take-over options.
+
+The tests are bound by XLA compiling their programs on the CPU, so each program is compiled once:
+the setup fixture jits the programs the tests share, with the arrays that vary between tests as
+arguments (one learner rollout serves β = 0 and β = 1; one expert clip every clip; one BC loss and
+gradient with F_vis frozen the gradient test, β = 1's BC side and the by-hand BC loss), and the BC
+and PPO updates are the stage functions of a TINY job, the programs every TINY job compiles (the
+persistent compilation cache shares them with the job tests).
+"""
 
 from __future__ import annotations
 
 import dataclasses
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -13,47 +22,78 @@ import pytest
 
 from memonav_jax import world
 from memonav_jax.acting import imitation
-from memonav_jax.acting.actor import Actor
 from memonav_jax.agent import policy
 from memonav_jax.env import episodes, geodesic
 from memonav_jax.env.geodesic import STOP
 from memonav_jax.env.scenes.scene import scene_at
-from memonav_jax.train import bc, dagger, losses, ppo
+from memonav_jax.train import bc, dagger, losses
 from memonav_jax.train import job as job_lib
 from memonav_jax.train.state import new_train_state
 from tests.helpers import assert_trees_equal, tiny_config
 
-T = 12
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    """A job of TINY's config (its actor, BC's and PPO's first pools, its compiled stage functions,
+    the same programs other tests' TINY jobs compile), fresh policy and F_loc variables, and
+    the programs the tests share (each compiled once for the module)."""
+    cfg = tiny_config()
+    job = job_lib.Job(cfg, tmp_path_factory.mktemp("pools"), tensorboard=False, quiet=True)
+    try:
+        actor, params, ppo_params = job.actor, job.first_pool("bc"), job.first_pool("ppo")
+        functions = SimpleNamespace(bc=job.functions("bc"), ppo=job.functions("ppo"))
+    finally:
+        job.logger.close()
+    variables = job_lib.fresh_policy(cfg, jax.random.PRNGKey(0))
+    loc = job_lib.fresh_loc(actor, cfg, jax.random.PRNGKey(1))
+    T, B = cfg.bc.clip_len, cfg.bc.num_envs  # every segment and clip here: BC's
+    # vis_lr_scale = 0 only stops F_vis's gradient (`Actor.replay`): the loss and its parts are BC's own
+    frozen = dataclasses.replace(cfg.bc, vis_lr_scale=0.0)
+    bc_grad = jax.grad(bc.bc_loss, has_aux=True)
+    programs = SimpleNamespace(
+        carry=jax.jit(lambda k: actor.initial_carry(params, k, B)),
+        learner=jax.jit(lambda c, k, beta: imitation.learner_segment(actor, variables, loc, params, c, k, T, beta,
+                                                                     "expert")),
+        clip=jax.jit(lambda s: imitation.expert_clip(actor, loc, params, s, T)),
+        augment=jax.jit(imitation.augment_goal_yaw),
+        # (grads, parts) of BC's loss with F_vis frozen, for any state, pool, clip and key
+        frozen_bc=jax.jit(lambda p, st, env_params, start, records, key: bc_grad(p, st, actor, frozen, env_params,
+                                                                                 start, records, key)),
+    )
+    return SimpleNamespace(cfg=cfg, actor=actor, params=params, ppo_params=ppo_params, variables=variables, loc=loc,
+                           T=T, B=B, functions=functions, programs=programs)
 
 
 @pytest.fixture(scope="module")
-def setup():
-    cfg = tiny_config("bc.num_envs=4", f"bc.clip_len={T}", f"dagger.rollout_len={T}", "agent.dropout=0.0")
-    env = world.make_env(cfg)
-    actor = Actor(env, cfg.agent)
-    bank = world.scene_bank(cfg, "train")
-    params = world.episode_params(env, bank, "imitation", 8, 0)
-    variables = job_lib.fresh_policy(cfg, jax.random.PRNGKey(0))
-    loc = job_lib.fresh_loc(actor, cfg, jax.random.PRNGKey(1))
-    return cfg, actor, params, variables, loc
+def episodes_at_start(setup):
+    """BC's envs started with key 2: their carry and the expert's clip from there."""
+    carry = setup.programs.carry(jax.random.PRNGKey(2))
+    _, clip, _ = setup.programs.clip(carry.env_state)
+    return carry, clip
 
 
-def learner(setup, beta, wrong_stop="expert", key=3):
-    _cfg, actor, params, variables, loc = setup
-    carry = actor.initial_carry(params, jax.random.PRNGKey(2), 4)
-    run = jax.jit(lambda c, k: imitation.learner_segment(actor, variables, loc, params, c, k, T, beta, wrong_stop))
-    return carry, run(carry, jax.random.PRNGKey(key))
+@pytest.fixture(scope="module")
+def frozen_bc_on_clip(setup, episodes_at_start):
+    """A fresh BC state and (grads, parts) of its loss, F_vis frozen, on the clip from key 2."""
+    _, clip = episodes_at_start
+    state = new_train_state(setup.variables, setup.loc, bc.bc_optimizer(setup.cfg.bc), jax.random.PRNGKey(4))
+    start = policy.initial_agent_state(setup.cfg.agent, setup.B)
+    return state, setup.programs.frozen_bc(state.params, state, setup.params, start, clip, jax.random.PRNGKey(5))
+
+
+def learner(setup, carry, beta, key=3):
+    """The learner's segment from `carry` with β = beta (wrong STOPs replaced by the expert's)."""
+    return setup.programs.learner(carry, jax.random.PRNGKey(key), jnp.float32(beta))
 
 
 @pytest.mark.slow
-@pytest.mark.ci
-def test_labels_are_the_experts_action_at_each_visited_state(setup):
-    cfg, _actor, params, _, _ = setup
-    _, (_, segment, _, _) = learner(setup, 0.0)
+def test_labels_are_the_experts_action_at_each_visited_state(setup, episodes_at_start):
+    params = setup.params
+    _, segment, _, _ = learner(setup, episodes_at_start[0], 0.0)
     rec = segment.records
-    expert_cfg = geodesic.expert_for(cfg.env.success_distance)
+    expert_cfg = geodesic.expert_for(setup.cfg.env.success_distance)
     field = lambda e, g: params.pool.fields[e, g].astype(jnp.float32)
-    at_state = jax.vmap(jax.vmap(lambda e, g, p: geodesic.expert_action(field(e, g), p, expert_cfg)))
+    at_state = jax.jit(jax.vmap(jax.vmap(lambda e, g, p: geodesic.expert_action(field(e, g), p, expert_cfg))))
     np.testing.assert_array_equal(segment.expert_action, at_state(rec.episode, rec.goal_index, rec.pose))
     # β = 0: the learner's own actions are executed, except its wrong STOPs, replaced by the expert's
     wrong = np.asarray(segment.wrong_stop)
@@ -74,35 +114,27 @@ def test_wrong_stop_end_lets_the_learners_stop_end_the_episode():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
-def test_beta_one_reproduces_bc_on_the_same_episodes(setup):
-    cfg, actor, params, variables, loc = setup
-    carry, (_, segment, _, _) = learner(setup, 1.0)
-    _, clip, _ = jax.jit(lambda s: imitation.expert_clip(actor, loc, params, s, T))(carry.env_state)
+def test_beta_one_reproduces_bc_on_the_same_episodes(setup, episodes_at_start, frozen_bc_on_clip):
+    cfg, actor, params = setup.cfg, setup.actor, setup.params
+    carry, clip = episodes_at_start
+    _, segment, _, _ = learner(setup, carry, 1.0)
     for name in ("episode", "goal_index", "pose", "action", "episode_start", "done"):
         np.testing.assert_array_equal(getattr(segment.records, name), getattr(clip, name))
-    state = new_train_state(variables, loc, bc.bc_optimizer(cfg.bc), jax.random.PRNGKey(4))
-    start = policy.initial_agent_state(cfg.agent, 4)
-    key = jax.random.PRNGKey(5)
-    _, bc_parts = bc.bc_loss(state.params, state, actor, cfg.bc, params, start, clip, key)
+    state, (_, bc_parts) = frozen_bc_on_clip  # BC's loss on the clip: key 5, the agent's initial state
+    start = policy.initial_agent_state(cfg.agent, setup.B)
     returns = jnp.zeros_like(clip.reward)
-    _, dagger_parts = dagger.dagger_loss(state.params, state, actor, cfg.dagger, params, start, segment, returns, key)
-    np.testing.assert_allclose(dagger_parts["action_ce"], bc_parts["action_ce"], rtol=1e-5)
+    dagger_ce = jax.jit(lambda st, sg, r, k: dagger.dagger_loss(st.params, st, actor, cfg.dagger, params, start, sg,
+                                                                r, k)[1]["action_ce"])
+    np.testing.assert_allclose(dagger_ce(state, segment, returns, jax.random.PRNGKey(5)), bc_parts["action_ce"],
+                               rtol=1e-5)
 
 
 @pytest.mark.slow
-@pytest.mark.ci
-def test_a_frozen_f_vis_gets_no_gradient_and_the_rest_does(setup):
-    cfg, actor, params, variables, loc = setup
-    carry = actor.initial_carry(params, jax.random.PRNGKey(2), 4)
-    _, clip, _ = jax.jit(lambda s: imitation.expert_clip(actor, loc, params, s, T))(carry.env_state)
-    state = new_train_state(variables, loc, bc.bc_optimizer(cfg.bc), jax.random.PRNGKey(4))
-    start = policy.initial_agent_state(cfg.agent, 4)
-    frozen = dataclasses.replace(cfg.bc, vis_lr_scale=0.0)
-    loss = lambda p: bc.bc_loss(p, state, actor, frozen, params, start, clip, jax.random.PRNGKey(5))[0]
-    grads = jax.jit(jax.grad(loss))(state.params)
-    assert float(optax.global_norm(grads.pop("visual_encoder"))) == 0.0
-    assert float(optax.global_norm(grads)) > 0.0
+def test_a_frozen_f_vis_gets_no_gradient_and_the_rest_does(frozen_bc_on_clip):
+    _, (grads, _) = frozen_bc_on_clip
+    grads, norm = dict(grads), jax.jit(optax.global_norm)
+    assert float(norm(grads.pop("visual_encoder"))) == 0.0
+    assert float(norm(grads)) > 0.0
 
 
 def test_beta_schedule_runs_from_start_to_end():
@@ -110,22 +142,27 @@ def test_beta_schedule_runs_from_start_to_end():
     np.testing.assert_allclose([dagger.beta_at(cfg, u) for u in (0, 2, 4, 10)], [0.8, 0.5, 0.2, 0.2], rtol=1e-6)
 
 
+@pytest.fixture(scope="module")
+def bc_streams(setup):
+    """The job's BC streams of its first pool (random phases up to one clip) and the clip they walk next."""
+    streams = setup.functions.bc.new_carry(setup.params, 0)
+    _, records, _ = setup.programs.clip(streams)
+    return streams, records
+
+
 @pytest.mark.slow
-@pytest.mark.ci
-def test_clips_start_at_random_phases_with_memory_reset(setup):
-    _cfg, actor, params, _, loc = setup
-    streams = jax.jit(lambda k: imitation.warm_start(actor, params, k, 8, T))(jax.random.PRNGKey(6))
+def test_clips_start_at_random_phases_with_memory_reset(setup, bc_streams):
+    streams, records = bc_streams
+    assert setup.cfg.bc.random_phase
     assert len(set(np.asarray(streams.episode.step).tolist())) > 2  # streams at different phases
-    _, records, _ = jax.jit(lambda s: imitation.expert_clip(actor, loc, params, s, T))(streams)
     assert np.all(records.episode_start[0])
     assert np.any(records.step[0] > 0)  # some clips start inside their episode
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_goal_yaw_augmentation_rolls_each_goal_panorama(setup):
-    _, _, params, _, _ = setup
-    rolled = imitation.augment_goal_yaw(params, jax.random.PRNGKey(7))
+    params = setup.params
+    rolled = setup.programs.augment(params, jax.random.PRNGKey(7))
     width = params.goal_rgb.shape[3]
     shifts = set()
     for p in range(params.goal_rgb.shape[0]):
@@ -139,19 +176,18 @@ def test_goal_yaw_augmentation_rolls_each_goal_panorama(setup):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
-def test_bc_trains_on_the_rolled_goal_panoramas(setup):
-    cfg, actor, params, variables, loc = setup
-    state = new_train_state(variables, loc, bc.bc_optimizer(cfg.bc), jax.random.PRNGKey(8))
-    streams = bc.initial_streams(actor, cfg.bc, params, jax.random.PRNGKey(9))
-    on = jax.jit(lambda s, c: bc.bc_update(actor, cfg.bc, params, s, c))(state, streams)[2]["bc/action_ce"]
+def test_bc_trains_on_the_rolled_goal_panoramas(setup, bc_streams):
+    cfg, actor, params, fns = setup.cfg, setup.actor, setup.params, setup.functions.bc
+    streams, records = bc_streams
+    assert cfg.bc.goal_yaw_augment
+    state = new_train_state(setup.variables, setup.loc, fns.optimizer, fns.state_key)
+    on = fns.update(params, state, streams)[2]["bc/action_ce"]  # the job's BC update
     # by hand: the clip replayed on the goal panoramas rolled with the update's augmentation key
     _, k_aug, k_loss = jax.random.split(state.key, 3)
-    _, records, _ = imitation.expert_clip(actor, loc, params, streams, T)
-    start = policy.initial_agent_state(cfg.agent, 4)
+    start = policy.initial_agent_state(cfg.agent, setup.B)
     st = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, actor.observation(streams)))
-    loss = jax.jit(lambda p: bc.bc_loss(st.params, st, actor, cfg.bc, p, start, records, k_loss)[1]["action_ce"])
-    by_hand, unrolled = loss(imitation.augment_goal_yaw(params, k_aug)), loss(params)
+    ce = lambda p: setup.programs.frozen_bc(st.params, st, p, start, records, k_loss)[1]["action_ce"]
+    by_hand, unrolled = ce(setup.programs.augment(params, k_aug)), ce(params)
     np.testing.assert_allclose(on, by_hand, rtol=1e-5)
     assert abs(float(on) - float(unrolled)) > 1e-7  # the policy is not rotation invariant: the roll matters
 
@@ -161,11 +197,8 @@ def test_stop_labels_are_weighted():
     np.testing.assert_array_equal(imitation.class_weights(labels, 4.0), [[4.0, 1.0], [1.0, 4.0]])
 
 
-@pytest.mark.slow
-@pytest.mark.ci
-def test_imitation_pool_mixes_one_goal_and_multi_goal_episodes(setup):
-    cfg = setup[0]
-    scene = scene_at(world.scene_bank(cfg, "train"), 0)
+def test_imitation_pool_mixes_one_goal_and_multi_goal_episodes():
+    scene = scene_at(world.scene_bank(tiny_config(), "train"), 0)
     eps = episodes.sample_episodes(scene, "imitation", 40, np.random.default_rng(0))
     counts = {e.num_goals for e in eps}
     assert 1 in counts and counts & {2, 3, 4}
@@ -173,28 +206,26 @@ def test_imitation_pool_mixes_one_goal_and_multi_goal_episodes(setup):
     assert episodes.num_goals_of("imitation") == 4
 
 
-@pytest.mark.slow
-@pytest.mark.ci
 def test_the_expert_stops_inside_the_success_radius_with_its_margin():
     expert_cfg = geodesic.expert_for(1.0)
     assert expert_cfg.stop_radius == pytest.approx(1.0 - geodesic.STOP_MARGIN)
     free = np.ones((40, 40), bool)
     field = geodesic.distance_fields_reference(free, np.array([[20, 20]]))[0]
-    at = lambda d: int(geodesic.expert_action(field, jnp.array([2.05 + d, 2.05, 0.0]), expert_cfg))
+    action = jax.jit(lambda pose: geodesic.expert_action(field, pose, expert_cfg))  # one compile for both poses
+    at = lambda d: int(action(jnp.array([2.05 + d, 2.05, 0.0])))
     assert at(0.7) == STOP and at(0.9) != STOP
     with pytest.raises(ValueError, match="margin"):
         geodesic.expert_for(0.1)
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_ppo_value_warmup_changes_only_the_critic(setup):
-    _cfg, actor, params, variables, loc = setup
-    pcfg = tiny_config("ppo.value_warmup_updates=1", "ppo.expert_coef=1.0", "ppo.expert_decay_updates=4").ppo
-    state = new_train_state(variables, loc, ppo.ppo_optimizer(pcfg), jax.random.PRNGKey(10))
-    carry = actor.initial_carry(params, jax.random.PRNGKey(11), pcfg.num_envs)
-    new_state, _, metrics = jax.jit(lambda s, c: ppo.ppo_update(actor, pcfg, params, s, c))(state, carry)
-    assert float(metrics["train/value_warmup"]) == 1.0 and float(metrics["train/expert_weight"]) == 1.0
+    pcfg, fns, params = setup.cfg.ppo, setup.functions.ppo, setup.ppo_params
+    assert pcfg.value_warmup_updates >= 1 and pcfg.expert_coef > 0  # TINY's PPO: a critic warm-up, an expert term
+    state = new_train_state(setup.variables, setup.loc, fns.optimizer, fns.state_key)
+    new_state, _, metrics = fns.update(params, state, fns.new_carry(params, 0))  # the job's first PPO update
+    assert float(metrics["train/value_warmup"]) == 1.0
+    assert float(metrics["train/expert_weight"]) == pytest.approx(pcfg.expert_coef)
     assert "train/expert_ce" in metrics
     for name in state.params:
         same = all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(state.params[name]),
@@ -214,7 +245,6 @@ def test_value_clip_zero_is_the_plain_squared_error_and_expert_weight_decays():
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_dagger_resume_is_exact(tmp_path):
     cfg = tiny_config("run.stages=[dagger]", "dagger.updates=3", "eval.every=0")
     full, _ = job_lib.run(cfg, tmp_path / "full", tensorboard=False)

@@ -1,164 +1,259 @@
-"""The training job: stages, resume equality, NaN stop, checkpoint errors, the CLI."""
+"""The training job: stages, resume equality, NaN stop, checkpoint errors, the CLI.
+
+Compiling rules this file's wall time (each update program is 30-90 s of XLA on 2 CPU cores, and
+even a persistent-cache hit re-traces and lowers it, ~20 s), so jobs are few and alike: all but the
+pretrain one run TINY with the same compiled programs (`tiny_job`, varying only stage lengths and
+`job.BOOKKEEPING_KEYS`), and two module fixtures serve most tests: `uninterrupted`, one run start
+to end without compiling ahead, and `resumed`, the same run stopped three ways and resumed each
+time, compiling ahead (a resumed jitted update takes committed arrays and would compile anew).
+"""
 
 from __future__ import annotations
 
+import builtins
+import contextlib
 import json
+import shutil
+from types import SimpleNamespace
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from memonav_jax.checkpoint import Checkpointer, CheckpointError
+from memonav_jax.train import ahead as ahead_lib
 from memonav_jax.train import job as job_lib
+from memonav_jax.train import __main__ as train_cli
 from memonav_jax.train.__main__ import main as train_main
 from memonav_jax.train.ahead import CompiledOrJitted
 from tests.helpers import TINY, assert_finite_tree, assert_trees_equal, tiny_config
 
 STAGES = "run.stages=[bc,ppo]"
+# `resumed` stops inside BC and lengthens it (BC >= 3); in PPO it stops after an update not saved (its 3rd, after a
+# checkpoint at its 2nd), then at its 3rd again, leaving the CLI 2 updates to show that the time limit was lifted
+BC_UPDATES, PPO_UPDATES = 3, 5
+LAST = BC_UPDATES + PPO_UPDATES
+PLAIN = "run.compile_ahead=false"
 
 
-@pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("full")
-    variables, loc = job_lib.run(tiny_config(STAGES), run_dir, tensorboard=False)
-    return run_dir, variables, loc
+def tiny_job(*overrides: str):
+    """The config of every job here but the pretrain one: the same programs, whatever these overrides."""
+    return tiny_config(STAGES, f"bc.updates={BC_UPDATES}", f"ppo.updates={PPO_UPDATES}", *overrides)
 
 
-@pytest.mark.slow
-@pytest.mark.ci
-def test_job_writes_metrics_checkpoints_and_config(uninterrupted):
-    run_dir, variables, _ = uninterrupted
-    assert_finite_tree(variables)
-    lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    keys = set().union(*lines)
-    assert {"bc/action_ce", "train/success", "train/policy", "ppo/sps", "bc/sps"} <= keys
-    assert [x["step"] for x in lines] == [1, 2, 3, 4]
-    for stage, first in (("bc", 0), ("ppo", 2)):  # each stage's first logged update carries its start-up times
-        assert lines[first][f"{stage}/first_update_s"] > 0 and lines[first][f"{stage}/pool_build_s"] > 0
-        assert f"{stage}/first_update_s" not in lines[first + 1]
-    assert (run_dir / "config.yaml").is_file()
-    assert Checkpointer(run_dir / "checkpoints").latest_step() == 4
+def checkpoints(run_dir) -> Checkpointer:
+    """A new reader of the run's checkpoints (one made earlier does not see later steps)."""
+    return Checkpointer(run_dir / "checkpoints")
 
 
-@pytest.mark.slow
-@pytest.mark.ci
-def test_each_stage_validates_at_its_end_unless_eval_every_is_zero(uninterrupted, tmp_path):
-    run_dir, _, _ = uninterrupted
-    lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    assert [x["step"] for x in lines if "eval/success" in x] == [2, 4]  # the last BC and PPO updates
-    job_lib.run(tiny_config("run.stages=[bc]", "eval.every=0"), tmp_path, tensorboard=False)
-    lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    assert lines and not any("eval/success" in x for x in lines)
+def records(run_dir):
+    return [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
 def untimed(run_dir):
     """metrics.jsonl without the wall-clock figures."""
-    lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    return [{k: v for k, v in x.items() if not k.endswith(("_s", "/sps"))} for x in lines]
+    return [{k: v for k, v in x.items() if not k.endswith(("_s", "/sps"))} for x in records(run_dir)]
 
 
-@pytest.mark.slow
-@pytest.mark.ci
-def test_compiling_stages_ahead_changes_no_number(uninterrupted, tmp_path):
-    run_dir, variables, _ = uninterrupted  # compiled its stages ahead (run.compile_ahead's default)
-    plain, _ = job_lib.run(tiny_config(STAGES, "run.compile_ahead=false"), tmp_path, tensorboard=False)
-    assert_trees_equal(plain, variables)
-    assert untimed(tmp_path) == untimed(run_dir)
+@contextlib.contextmanager
+def recorded(module, name: str):
+    """Records the messages `module.<name>` (a print-like function) is called with, and calls it.
+    Module fixtures cannot take capsys, and a redirected sys.stdout does not survive pytest's
+    capture being suspended and resumed (as live logging does)."""
+    said, passed = [], getattr(module, name, builtins.print)
+
+    def record(*args, **kwargs):
+        said.append(" ".join(map(str, args)))
+        return passed(*args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(module, name, record, raising=False)
+        yield said
 
 
-@pytest.mark.slow
-@pytest.mark.ci
-def test_each_stage_runs_the_update_compiled_for_it_ahead(tmp_path, monkeypatch, capfd):
-    taken, take = {}, job_lib.AheadCompiler.take
+@contextlib.contextmanager
+def ahead_takes():
+    """Records, per `begin()`, the programs the stages take from `job.AheadCompiler`."""
+    parts, take = [], job_lib.AheadCompiler.take
 
     def spy(self, name, jitted):
-        taken[name] = take(self, name, jitted)
-        return taken[name]
+        parts[-1][name] = take(self, name, jitted)
+        return parts[-1][name]
 
-    monkeypatch.setattr(job_lib.AheadCompiler, "take", spy)
-    job_lib.run(tiny_config(STAGES, "bc.updates=1", "ppo.updates=1"), tmp_path, tensorboard=False)
-    assert set(taken) == {"bc/update", "bc/probe", "ppo/update"}
-    assert all(isinstance(p, CompiledOrJitted) and p.uses_compiled for p in taken.values())
-    err = capfd.readouterr().err
-    assert "compiling it again" not in err and "ahead failed" not in err
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(job_lib.AheadCompiler, "take", spy)
+        yield SimpleNamespace(parts=parts, begin=lambda: parts.append({}))
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """A BC + PPO run start to end, its updates jitted in the stages (run.compile_ahead=false)."""
+    run_dir = tmp_path_factory.mktemp("full")
+    with ahead_takes() as takes:
+        takes.begin()
+        variables, loc = job_lib.run(tiny_job(PLAIN), run_dir, tensorboard=False)
+    return SimpleNamespace(run_dir=run_dir, variables=variables, loc=loc, taken=takes.parts[0])
+
+
+@pytest.fixture(scope="module")
+def resumed(tmp_path_factory):
+    """`uninterrupted`'s run stopped and resumed in four parts, taking its updates compiled ahead
+    (but for part 1's, jitted: a fresh start compiles the same programs either way):
+    1. the CLI starts it shorter (BC 2, PPO 4 updates) with a time limit and run.checkpoint_every=100:
+       it stops after BC's first update;
+    2. resumed with the full lengths and run.checkpoint_every=2, preempted (stop_after) after 5 updates:
+       the last checkpoint is PPO's 2nd update (step 5), its 3rd (step 6) is logged but not saved;
+    3. resumed with a time limit: stops after PPO's 3rd update, checkpointed inside PPO;
+    4. the CLI resumes it with the run's own config (3's, time limit included), lifting the limit: PPO's
+       4th and 5th updates.
+    What each part returned and left behind is kept for the tests."""
+    run_dir = tmp_path_factory.mktemp("resumed")
+    seen = SimpleNamespace(run_dir=run_dir)
+    cli = [f"--run-dir={run_dir}", "--no-tensorboard"]
+    with ahead_takes() as takes, recorded(ahead_lib, "warn") as warned:
+        takes.begin()
+        with recorded(train_cli, "print") as out:
+            seen.cli_stop = train_main(cli + ["--config", "configs/quick.yaml", *TINY, STAGES, PLAIN,
+                                              f"bc.updates={BC_UPDATES - 1}", f"ppo.updates={PPO_UPDATES - 1}",
+                                              "run.time_limit_s=1e-6", "run.checkpoint_every=100"])
+        seen.cli_stop_out, seen.time_limit_meta = "\n".join(out), checkpoints(run_dir).read_meta()
+
+        takes.begin()
+        seen.preempted = job_lib.run(tiny_job("run.checkpoint_every=2"), run_dir, resume=True, tensorboard=False,
+                                     stop_after=BC_UPDATES - 1 + 3)
+        seen.preempted_latest = checkpoints(run_dir).latest_step()
+        seen.preempted_meta = checkpoints(run_dir).read_meta()
+        seen.preempted_logged = [x["step"] for x in records(run_dir)]
+
+        takes.begin()
+        seen.in_ppo = job_lib.run(tiny_job("run.time_limit_s=1e-6"), run_dir, resume=True, tensorboard=False)
+        seen.in_ppo_meta = checkpoints(run_dir).read_meta()
+
+        takes.begin()
+        with recorded(train_cli, "print") as out:
+            seen.cli_resume = train_main(cli + ["--resume", "run.time_limit_s=0"])
+        seen.cli_resume_out = "\n".join(out)
+    seen.policy, seen.meta, seen.latest = checkpoints(run_dir).restore_policy()
+    seen.taken, seen.ahead_warnings = takes.parts, warned
+    return seen
 
 
 @pytest.mark.slow
-def test_resume_gives_identical_parameters(uninterrupted, tmp_path):
-    _, variables, _ = uninterrupted
-    cfg = tiny_config(STAGES)
-    assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=3) is None  # stops inside PPO
-    assert Checkpointer(tmp_path / "checkpoints").read_meta()["stage"] == "ppo"
-    resumed, _ = job_lib.run(cfg, tmp_path, resume=True, tensorboard=False)
-    assert_trees_equal(resumed, variables)
+def test_job_writes_metrics_checkpoints_and_config(uninterrupted):
+    run_dir = uninterrupted.run_dir
+    assert_finite_tree(uninterrupted.variables)
+    lines = records(run_dir)
+    keys = set().union(*lines)
+    assert {"bc/action_ce", "train/success", "train/policy", "ppo/sps", "bc/sps"} <= keys
+    assert [x["step"] for x in lines] == list(range(1, LAST + 1))
+    for stage, first in (("bc", 0), ("ppo", BC_UPDATES)):  # each stage's first logged update carries its start-up times
+        assert lines[first][f"{stage}/first_update_s"] > 0 and lines[first][f"{stage}/pool_build_s"] > 0
+        assert f"{stage}/first_update_s" not in lines[first + 1]
+    assert (run_dir / "config.yaml").is_file()
+    assert checkpoints(run_dir).latest_step() == LAST
 
 
 @pytest.mark.slow
-def test_resume_logs_each_step_once(tmp_path):
-    cfg = tiny_config(STAGES, "run.checkpoint_every=2")
-    assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=3) is None  # step 3 logged, not saved
-    assert Checkpointer(tmp_path / "checkpoints").latest_step() == 2
-    job_lib.run(cfg, tmp_path, resume=True, tensorboard=False)
-    steps = [json.loads(x)["step"] for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    assert steps == [1, 2, 3, 4]
+def test_each_stage_validates_at_its_end_unless_eval_every_is_zero(uninterrupted, tmp_path):
+    lines = records(uninterrupted.run_dir)
+    assert [x["step"] for x in lines if "eval/success" in x] == [BC_UPDATES, LAST]  # the last BC and PPO updates
+    job_lib.run(tiny_config("run.stages=[bc]", "bc.updates=1", "eval.every=0"), tmp_path, tensorboard=False)
+    lines = records(tmp_path)
+    assert lines and not any("eval/success" in x for x in lines)
 
 
 @pytest.mark.slow
-@pytest.mark.ci
+def test_compiling_stages_ahead_changes_no_number(uninterrupted, resumed):
+    # `uninterrupted` jitted every update in its stages; `resumed` ran the same updates compiled ahead, all
+    # but BC's first (part 1 jitted it; the ahead-compiled BC update ran the 2nd and 3rd)
+    assert not uninterrupted.taken
+    assert {name for part in resumed.taken for name in part} == {"bc/update", "bc/probe", "ppo/update"}
+    assert_trees_equal(resumed.policy["variables"], uninterrupted.variables)
+    assert untimed(resumed.run_dir) == untimed(uninterrupted.run_dir)
+
+
+@pytest.mark.slow
+def test_each_stage_runs_the_update_compiled_for_it_ahead(resumed):
+    cli_start, both_stages, *in_ppo = resumed.taken
+    assert not cli_start  # run.compile_ahead=false
+    assert set(both_stages) == {"bc/update", "bc/probe", "ppo/update"}
+    assert [set(part) for part in in_ppo] == [{"ppo/update"}, {"ppo/update"}]  # BC done: not compiled
+    assert all(isinstance(p, CompiledOrJitted) and p.uses_compiled for part in resumed.taken for p in part.values())
+    assert not any("compiling it again" in w or "ahead failed" in w for w in resumed.ahead_warnings)
+
+
+@pytest.mark.slow
+def test_resume_gives_identical_parameters(uninterrupted, resumed):
+    assert resumed.preempted is None and resumed.in_ppo is None
+    meta = resumed.preempted_meta
+    assert (meta["stage"], meta["stage_update"]) == ("ppo", 2)  # part 3 resumed there
+    assert (resumed.in_ppo_meta["stage"], resumed.in_ppo_meta["stage_update"]) == ("ppo", 3)  # so did part 4
+    assert resumed.latest == LAST
+    assert_trees_equal(resumed.policy["variables"], uninterrupted.variables)
+    assert_trees_equal(resumed.policy["loc_variables"], uninterrupted.loc)
+
+
+@pytest.mark.slow
+def test_resume_logs_each_step_once(uninterrupted, resumed):
+    assert resumed.preempted is None
+    assert resumed.preempted_latest == BC_UPDATES + 2  # PPO's 2nd update saved (run.checkpoint_every=2) ...
+    assert resumed.preempted_logged == list(range(1, BC_UPDATES + 4))  # ... its 3rd logged, not saved
+    assert [x["step"] for x in records(resumed.run_dir)] == list(range(1, LAST + 1))
+    assert untimed(resumed.run_dir) == untimed(uninterrupted.run_dir)
+
+
+@pytest.mark.slow
 def test_resume_with_another_config_is_refused(uninterrupted):
-    run_dir, _, _ = uninterrupted
     with pytest.raises(CheckpointError, match="another config"):
-        job_lib.Job(tiny_config(STAGES, "ppo.lr=1e-3"), run_dir, resume=True, tensorboard=False)
+        job_lib.Job(tiny_job(PLAIN, "ppo.lr=1e-3"), uninterrupted.run_dir, resume=True, tensorboard=False)
 
 
 @pytest.mark.slow
-def test_time_limit_checkpoints_and_stops_then_resume_is_identical(uninterrupted, tmp_path):
-    _, variables, _ = uninterrupted
-    assert job_lib.run(tiny_config(STAGES, "run.time_limit_s=1e-6", "run.checkpoint_every=100"), tmp_path, tensorboard=False) is None
-    meta = Checkpointer(tmp_path / "checkpoints").read_meta()
+def test_time_limit_checkpoints_and_stops_then_resume_is_identical(uninterrupted, resumed):
+    assert resumed.cli_stop == 0  # `job.run` returned None (the CLI says so below)
+    meta = resumed.time_limit_meta  # its config: run.checkpoint_every=100
     assert (meta["stage"], meta["stage_update"]) == ("bc", 1)  # saved at once, off the checkpoint cadence
-    resumed, _ = job_lib.run(tiny_config(STAGES), tmp_path, resume=True, tensorboard=False)
-    assert_trees_equal(resumed, variables)
+    assert resumed.in_ppo is None  # part 3's time limit, with run.checkpoint_every=1
+    assert_trees_equal(resumed.policy["variables"], uninterrupted.variables)
 
 
 @pytest.mark.slow
-def test_resume_may_lengthen_the_current_and_later_stages(tmp_path):
-    cfg = tiny_config(STAGES)
-    assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=1) is None  # stops inside BC
-    longer = tiny_config(STAGES, f"bc.updates={cfg.bc.updates + 1}", f"ppo.updates={cfg.ppo.updates + 1}")
-    job_lib.run(longer, tmp_path, resume=True, tensorboard=False)
-    meta = Checkpointer(tmp_path / "checkpoints").read_meta()
-    assert (meta["stage"], meta["stage_update"], meta["completed"]) == ("ppo", cfg.ppo.updates + 1, True)
+def test_resume_may_lengthen_the_current_and_later_stages(resumed):
+    # part 1 ran BC_UPDATES - 1 and PPO_UPDATES - 1 updates and stopped inside BC; part 2 one more of each
+    assert resumed.time_limit_meta["config"]["bc"]["updates"] == BC_UPDATES - 1
+    assert resumed.time_limit_meta["config"]["ppo"]["updates"] == PPO_UPDATES - 1
+    assert resumed.time_limit_meta["stage"] == "bc"
+    meta = resumed.meta
+    assert (meta["stage"], meta["stage_update"], meta["completed"]) == ("ppo", PPO_UPDATES, True)
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_resume_may_not_change_a_finished_stage_or_go_below_the_checkpoint(uninterrupted):
-    run_dir, _, _ = uninterrupted  # its latest checkpoint is PPO's last update
-    cfg = tiny_config(STAGES)
+    run_dir = uninterrupted.run_dir  # its latest checkpoint is PPO's last update
     with pytest.raises(CheckpointError, match="bc.updates differ"):
-        job_lib.Job(tiny_config(STAGES, f"bc.updates={cfg.bc.updates + 1}"), run_dir, resume=True, tensorboard=False)
+        job_lib.Job(tiny_job(PLAIN, f"bc.updates={BC_UPDATES + 1}"), run_dir, resume=True, tensorboard=False)
     with pytest.raises(CheckpointError, match="past the"):
-        job_lib.Job(tiny_config(STAGES, f"ppo.updates={cfg.ppo.updates - 1}"), run_dir, resume=True, tensorboard=False)
+        job_lib.Job(tiny_job(PLAIN, f"ppo.updates={PPO_UPDATES - 1}"), run_dir, resume=True, tensorboard=False)
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_a_fresh_run_never_overwrites_an_existing_run(uninterrupted):
-    run_dir, _, _ = uninterrupted
     with pytest.raises(CheckpointError, match="already holds checkpoints"):
-        job_lib.Job(tiny_config(STAGES), run_dir, tensorboard=False)
+        job_lib.Job(tiny_job(PLAIN), uninterrupted.run_dir, tensorboard=False)
 
 
 @pytest.mark.slow
-def test_cli_stops_at_its_time_limit_and_resumes_with_the_runs_own_config(tmp_path, capsys):
-    tiny = [f"--run-dir={tmp_path}", "--no-tensorboard", "--config", "configs/quick.yaml", *TINY, "run.stages=[bc]"]
-    assert train_main(tiny + ["run.time_limit_s=1e-6"]) == 0
-    assert "stopped at run.time_limit_s" in capsys.readouterr().out
-    assert train_main([f"--run-dir={tmp_path}", "--no-tensorboard", "--resume", "run.time_limit_s=0"]) == 0
-    assert "done:" in capsys.readouterr().out
-    meta = Checkpointer(tmp_path / "checkpoints").read_meta()
-    assert meta["completed"] and meta["stage"] == "bc"
+def test_cli_stops_at_its_time_limit_and_resumes_with_the_runs_own_config(resumed):
+    assert resumed.cli_stop == 0
+    assert "stopped at run.time_limit_s" in resumed.cli_stop_out
+    # --resume alone: the run's config.yaml (TINY sizes, part 3's time limit), lifted by run.time_limit_s=0, or
+    # it would stop again after one of the 2 updates left
+    own = resumed.in_ppo_meta
+    assert own["config"]["run"]["time_limit_s"] > 0 and PPO_UPDATES - own["stage_update"] >= 2
+    assert resumed.cli_resume == 0
+    assert "done:" in resumed.cli_resume_out
+    assert resumed.meta["completed"] and resumed.meta["stage"] == "ppo"
 
 
 def test_resume_without_checkpoint_is_a_clear_cli_error(tmp_path, capsys):
@@ -168,14 +263,10 @@ def test_resume_without_checkpoint_is_a_clear_cli_error(tmp_path, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_corrupted_checkpoint_is_a_clear_error(uninterrupted, tmp_path):
-    import shutil
-
-    run_dir, _, _ = uninterrupted
     copy = tmp_path / "copy"
-    shutil.copytree(run_dir, copy)
-    latest = copy / "checkpoints" / "4"
+    shutil.copytree(uninterrupted.run_dir, copy)
+    latest = copy / "checkpoints" / str(LAST)
     for f in (latest / "state").rglob("*"):
         if f.is_file() and f.stat().st_size > 0:
             f.write_bytes(b"garbage")
@@ -184,7 +275,7 @@ def test_corrupted_checkpoint_is_a_clear_error(uninterrupted, tmp_path):
         Checkpointer(copy / "checkpoints").read_meta()
     shutil.rmtree(latest / "meta")
     with pytest.raises(CheckpointError):
-        job_lib.Job(tiny_config(STAGES), copy, resume=True, tensorboard=False)
+        job_lib.Job(tiny_job(PLAIN), copy, resume=True, tensorboard=False)
 
 
 def test_bad_override_is_refused_before_compiling(tmp_path, capsys):
@@ -198,21 +289,39 @@ def test_bad_override_is_refused_before_compiling(tmp_path, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.ci
-def test_nan_stops_training_and_keeps_the_last_good_checkpoint(tmp_path):
-    cfg = tiny_config("run.stages=[bc]", "bc.updates=3", "bc.lr=1e38", "bc.max_grad_norm=1e38")
+def test_nan_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    """BC's second update starts from NaN parameters (as after a step that blew up) and its loss is NaN.
+    The NaN is put into the update's input rather than caused by a huge learning rate, which would
+    compile a BC update of its own (the learning rate is a constant of the program)."""
+    calls, program = [], job_lib.Job.program
+
+    def poisoned(self, name, jitted):
+        update = program(self, name, jitted)
+        if name != "bc/update":
+            return update
+
+        def diverging(params, state, carry):
+            calls.append(name)
+            if len(calls) == 2:
+                state = state.replace(params=jax.tree_util.tree_map(lambda x: jnp.full_like(x, jnp.nan), state.params))
+            return update(params, state, carry)
+
+        return diverging
+
+    monkeypatch.setattr(job_lib.Job, "program", poisoned)
     with pytest.raises(job_lib.TrainingDiverged, match="last good checkpoint"):
-        job_lib.run(cfg, tmp_path, tensorboard=False)
+        job_lib.run(tiny_config("run.stages=[bc]", "bc.updates=3", PLAIN), tmp_path, tensorboard=False)
+    assert len(calls) == 2  # it stopped at the first non-finite update
     ckpt = Checkpointer(tmp_path / "checkpoints")
-    policy, _, _ = ckpt.restore_policy()
+    policy, _, step = ckpt.restore_policy()
+    assert step == 1
     assert_finite_tree(policy["variables"])
 
 
 @pytest.mark.slow
-@pytest.mark.ci
 def test_pretrain_stage_reports_recall(tmp_path):
     job_lib.run(tiny_config("run.stages=[pretrain]"), tmp_path, tensorboard=False)
-    lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    lines = records(tmp_path)
     assert 0.0 <= lines[-1]["pretrain/val_recall_at_1"] <= 1.0
     assert jax.tree_util.tree_leaves(lines)
 
