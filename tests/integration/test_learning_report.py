@@ -25,8 +25,11 @@ def test_shuffled_goals_give_each_episode_the_next_ones_panoramas_and_keep_its_g
 
 @pytest.mark.slow  # compiles a BC and a DAgger update and the evaluation: minutes on CPU
 def test_learning_report_measures_both_stages_on_both_pools(capsys):
-    argv = ["--train-episodes", "4", "--bc-updates", "1", "--dagger-updates", "1", "--train-on-shuffled-goals",
-            "--vis-from-probe", "2", "--narrow-vision", "bc.num_envs=4", "dagger.num_envs=4"]
+    # as many training as held-out episodes (32), so that both pools' evaluations are one program; the
+    # smallest nets (the report's measuring is under test, not the recipe's learning)
+    argv = ["--train-episodes", "32", "--bc-updates", "1", "--dagger-updates", "1", "--train-on-shuffled-goals",
+            "--vis-from-probe", "2", "--narrow-vision", "bc.num_envs=4", "dagger.num_envs=4", "agent.vis_blocks=[1]",
+            "agent.graph_layers=1", "agent.lstm_layers=1"]
     assert learning_report.main(argv) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     imitation = [r["imitation"] for r in rows if "imitation" in r]
@@ -42,4 +45,4 @@ def test_learning_report_measures_both_stages_on_both_pools(capsys):
             assert 0.0 <= r["success"] <= 1.0 and 0.0 <= r["ended_by_stop"] <= 1.0 and r["steps"] > 0
         else:
             assert 0.0 <= r["p_stop_within_1m"] <= 1.0 and 0.0 <= r["p_stop_beyond_2m"] <= 1.0
-    assert all(r["train_episodes"] == 4 and r["bc_updates"] == 1 for r in rows)
+    assert all(r["train_episodes"] == 32 and r["bc_updates"] == 1 for r in rows)

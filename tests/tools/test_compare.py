@@ -112,10 +112,12 @@ def test_bad_arguments_are_refused(argv, message, capsys):
 
 @pytest.mark.slow
 def test_quick_smoke_trains_and_evaluates_one_model(tmp_path):
-    """The real subprocesses on the tiniest config: one model, one dataset, two episodes."""
+    """The real subprocesses on the tiniest config: one model, one BC update and no validation during
+    training, one dataset, two episodes."""
     out = tmp_path / "cmp"
     status = compare.main(["--config", "configs/quick.yaml", "--out", str(out), "--models", "vgm",
-                           "--datasets", "test_1goal_hard", "--limit", "2", *TINY, "run.stages=[bc]"])
+                           "--datasets", "test_1goal_hard", "--limit", "2", *TINY, "run.stages=[bc]", "bc.updates=1",
+                           "eval.every=0"])
     assert status == 0, "compare failed"
     result = json.loads((out / "vgm__test_1goal_hard.json").read_text())
     assert result["datasets"]["test_1goal_hard"]["summary"]["episodes"] == 2
