@@ -1,11 +1,32 @@
-"""Shared test helpers: the tiniest training config, and a "does not smoke" check."""
+"""Shared test helpers: the tiniest training config, a "does not smoke" check, and a training job
+in a subprocess."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import jax
 import numpy as np
+import pytest
 
+from memonav_jax.checkpoint import Checkpointer
 from memonav_jax.config import load_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+# `--dist loadfile` hands each worker whole files in collection order (pyproject turns xdist's own
+# reorder by test count off): the longest files go first, so that none of them starts last and
+# leaves the other worker idle (measured per file on 2 CPU cores; the rest keep their order).
+LONGEST_FIRST = ("tests/integration/test_learning.py", "tests/train/test_train_job.py",
+                 "tests/acting/test_replay.py", "tests/integration/test_multidevice.py",
+                 "tests/tools/test_bench_parts.py", "tests/train/test_imitation.py",
+                 "tests/tools/test_bench_tools.py", "tests/integration/test_learning_report.py",
+                 "tests/acting/test_actor.py", "tests/integration/test_job_signals.py")
+
 
 TINY = [
     "env.panorama.height=8", "env.panorama.width=32", "env.max_steps=40",
@@ -41,3 +62,37 @@ def assert_trees_equal(a, b) -> None:
     assert len(la) == len(lb)
     for x, y in zip(la, lb):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def start_training(run_dir: Path, *overrides: str) -> subprocess.Popen:
+    """`python -m memonav_jax.train` on the tiny config, sharing the tests' compilation cache (a
+    program a test compiled in-process is a cache hit here); its stdout and stderr go to files
+    beside `run_dir` (a pipe nobody reads would block it)."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir)
+    command = [sys.executable, "-m", "memonav_jax.train", "--config", "configs/quick.yaml", "--run-dir", str(run_dir),
+               "--no-tensorboard", *TINY, *overrides]
+    with open(f"{run_dir}.out", "w") as out, open(f"{run_dir}.err", "w") as err:
+        return subprocess.Popen(command, cwd=REPO, env=env, stdout=out, stderr=err)
+
+
+def training_output(run_dir: Path) -> tuple[str, str]:
+    """(stdout, stderr) of the training started by `start_training(run_dir)`."""
+    return Path(f"{run_dir}.out").read_text(), Path(f"{run_dir}.err").read_text()
+
+
+def wait_for(condition, process: subprocess.Popen, what: str, timeout_s: float = 1200.0) -> None:
+    """Polls `condition()` every 50 ms; fails if `process` exits first or `timeout_s` passes."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if process.poll() is not None:
+            pytest.fail(f"training exited ({process.returncode}) before {what}:\n{process.args}")
+        if time.monotonic() > deadline:
+            process.kill()
+            pytest.fail(f"no {what} within {timeout_s:.0f} s")
+        time.sleep(0.05)
+
+
+def latest_checkpoint(run_dir: Path) -> int | None:
+    """The latest checkpoint step of the run in `run_dir`, None before its first."""
+    folder = run_dir / "checkpoints"
+    return Checkpointer(folder, create=False).latest_step() if folder.is_dir() else None

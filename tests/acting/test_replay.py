@@ -69,15 +69,18 @@ def _mid_episode_start(cfg, variables, key) -> policy.AgentState:
     return run((records, obs, keys))
 
 
+# One model per input the replay rebuilds from its tables: each LTM that is not recurrent
+# (embedding, none, the STM mean, excluded from the decoders), no memory (cnnlstm), VGM's map,
+# goal_match's similarity rows.  The ablations that only swap the working-memory network (gcn_wm,
+# dense GATv2) run that network per step under vmap and scan alike (tests/agent/test_graph.py
+# checks the networks).
 PARALLEL_CONFIGS = {
     "memonav": variant_config("memonav", **SMALL),
     "vgm": variant_config("vgm", **SMALL),
     "cnnlstm": variant_config("cnnlstm", **SMALL),
     "no_ltm": ablation_config("no_ltm", **SMALL),
     "mean_stm": ablation_config("mean_stm", **SMALL),
-    "gcn_wm": ablation_config("gcn_wm", **SMALL),
     "ltm_excluded": ablation_config("ltm_excluded", **SMALL),
-    "dense_gatv2": variant_config("memonav", graph_impl="dense", **SMALL),
     "goal_match": variant_config("memonav", goal_match=True, **SMALL),
 }
 

@@ -1,64 +1,28 @@
-"""A training job in a subprocess: SIGINT / SIGTERM checkpoint and exit cleanly; SIGKILL then
---resume reproduces the uninterrupted run (parameters and metrics.jsonl)."""
+"""A training job in a subprocess: SIGINT / SIGTERM checkpoint and exit cleanly; SIGKILL in
+pretraining then --resume reproduces the uninterrupted run (parameters and metrics.jsonl; BC and
+PPO killed and resumed: tests/train/test_train_job.py)."""
 
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
-import jax
 import pytest
 
-from memonav_jax.checkpoint import Checkpointer
 from memonav_jax.train import job as job_lib
-from tests.helpers import TINY, assert_trees_equal, tiny_config
+from tests.helpers import assert_trees_equal, latest_checkpoint, start_training, tiny_config, wait_for
+from tests.helpers import training_output as output
 
 pytestmark = pytest.mark.slow  # SIGINT / SIGTERM / SIGKILL: no run is lost
 
-REPO = Path(__file__).resolve().parents[2]
 TIMING_SUFFIXES = ("/sps", "_s")  # wall-clock measures differ between runs; every other value must not
-
-
-
-def start_training(run_dir: Path, *overrides: str) -> subprocess.Popen:
-    """`python -m memonav_jax.train` on the tiny config, sharing the tests' compilation cache (one
-    agent for every run here, so that a program one test compiles is a cache hit in the later ones); its stdout and stderr go to files beside `run_dir` (a pipe nobody reads would block it)."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir)
-    command = [sys.executable, "-m", "memonav_jax.train", "--config", "configs/quick.yaml", "--run-dir", str(run_dir),
-               "--no-tensorboard", *TINY, *overrides]
-    with open(f"{run_dir}.out", "w") as out, open(f"{run_dir}.err", "w") as err:
-        return subprocess.Popen(command, cwd=REPO, env=env, stdout=out, stderr=err)
-
-
-def output(run_dir: Path) -> tuple[str, str]:
-    """(stdout, stderr) of the training started by `start_training(run_dir)`."""
-    return Path(f"{run_dir}.out").read_text(), Path(f"{run_dir}.err").read_text()
-
-
-def wait_for(condition, process: subprocess.Popen, what: str, timeout_s: float = 1200.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if process.poll() is not None:
-            pytest.fail(f"training exited ({process.returncode}) before {what}:\n{process.args}")
-        if time.monotonic() > deadline:
-            process.kill()
-            pytest.fail(f"no {what} within {timeout_s:.0f} s")
-        time.sleep(0.05)
 
 
 def records(run_dir: Path) -> list[dict]:
     path = run_dir / "metrics.jsonl"
     return [json.loads(x) for x in path.read_text().splitlines()] if path.is_file() else []
-
-
-def latest_checkpoint(run_dir: Path) -> int | None:
-    folder = run_dir / "checkpoints"
-    return Checkpointer(folder, create=False).latest_step() if folder.is_dir() else None
 
 
 # pretraining's loop and the policy stages' loop each stop at their update boundary
@@ -103,10 +67,9 @@ def comparable(record: dict) -> dict:
     return {k: v for k, v in record.items() if not k.endswith(TIMING_SUFFIXES)}
 
 
-@pytest.mark.parametrize("stages", [("run.stages=[pretrain]", "pretrain.steps=10", "pretrain.eval_every=5"),
-                                    ("run.stages=[bc,ppo]", "bc.updates=6", "ppo.updates=4")])
-def test_sigkill_mid_update_then_resume_reproduces_the_uninterrupted_run(tmp_path, stages):
-    stages = (*stages, "run.checkpoint_every=2")
+def test_sigkill_mid_pretraining_then_resume_reproduces_the_uninterrupted_run(tmp_path):
+    """(The same for BC and PPO: tests/train/test_train_job.py, against its uninterrupted run.)"""
+    stages = ("run.stages=[pretrain]", "pretrain.steps=10", "pretrain.eval_every=5", "run.checkpoint_every=2")
     expected = job_lib.run(tiny_config(*stages), tmp_path / "full", tensorboard=False)
     killed = tmp_path / "killed"
     process = start_training(killed, *stages)

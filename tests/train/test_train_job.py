@@ -1,4 +1,4 @@
-"""The training job: stages, resume equality, NaN stop, checkpoint errors, the CLI.
+"""The training job: stages, resume equality (after a SIGKILL too), NaN stop, checkpoint errors, the CLI.
 
 Compiling rules this file's wall time (each update program is 30-90 s of XLA on 2 CPU cores, and
 even a persistent-cache hit re-traces and lowers it, ~20 s), so jobs are few and alike: all but the
@@ -14,6 +14,7 @@ import builtins
 import contextlib
 import json
 import shutil
+import signal
 from types import SimpleNamespace
 
 import jax
@@ -27,7 +28,8 @@ from memonav_jax.train import job as job_lib
 from memonav_jax.train import __main__ as train_cli
 from memonav_jax.train.__main__ import main as train_main
 from memonav_jax.train.ahead import CompiledOrJitted
-from tests.helpers import TINY, assert_finite_tree, assert_trees_equal, tiny_config
+from tests.helpers import (TINY, assert_finite_tree, assert_trees_equal, latest_checkpoint, start_training,
+                           tiny_config, wait_for)
 
 STAGES = "run.stages=[bc,ppo]"
 # `resumed` stops inside BC and lengthens it (BC >= 3); in PPO it stops after an update not saved (its 3rd, after a
@@ -201,6 +203,24 @@ def test_resume_logs_each_step_once(uninterrupted, resumed):
     assert resumed.preempted_logged == list(range(1, BC_UPDATES + 4))  # ... its 3rd logged, not saved
     assert [x["step"] for x in records(resumed.run_dir)] == list(range(1, LAST + 1))
     assert untimed(resumed.run_dir) == untimed(uninterrupted.run_dir)
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_reproduces_the_uninterrupted_run(uninterrupted, tmp_path):
+    """The job in a subprocess (compiling ahead, run.checkpoint_every=2), killed once it has a
+    checkpoint, then resumed here: the parameters and metrics.jsonl of `uninterrupted`."""
+    killed = tmp_path / "killed"
+    process = start_training(killed, STAGES, f"bc.updates={BC_UPDATES}", f"ppo.updates={PPO_UPDATES}",
+                             "run.checkpoint_every=2")
+    wait_for(lambda: latest_checkpoint(killed) is not None, process, "the first checkpoint")
+    process.send_signal(signal.SIGKILL)
+    process.wait(timeout=60)
+    assert process.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert latest_checkpoint(killed) < LAST
+    variables, loc = job_lib.run(tiny_job("run.checkpoint_every=2"), killed, resume=True, tensorboard=False)
+    assert_trees_equal((variables, loc), (uninterrupted.variables, uninterrupted.loc))
+    assert [x["step"] for x in records(killed)] == list(range(1, LAST + 1))
+    assert untimed(killed) == untimed(uninterrupted.run_dir)
 
 
 @pytest.mark.slow
