@@ -22,6 +22,10 @@ from tests.helpers import tiny_config
 BC_UPDATES, DAGGER_UPDATES = 300, 50
 TRAIN_EPISODES = 512  # with 64, BC memorises the goals (docs/RESULTS.md)
 EVAL_STEPS = 40
+# The test runs the recipe shorter, to fit CI: greedy SR 0.88, 0.09 with shuffled goals, P(STOP)
+# 0.53 within 1 m and 0.003 beyond 2 m (2-core CPU); 300 pretraining steps, 150 BC and 20 DAgger
+# updates give SR 0.47 (docs/RESULTS.md).
+TEST_VIS_STEPS, TEST_BC_UPDATES, TEST_DAGGER_UPDATES = 400, 200, 30
 
 
 # F_vis wide enough to read the goal's direction (base 4 / 16-d does not: docs/RESULTS.md),
@@ -134,11 +138,11 @@ def pooled(diag: dict, buckets: tuple[str, ...]) -> float:
 
 @pytest.mark.slow
 def test_the_recipe_finds_the_goal_by_recognising_it():
-    cfg = recipe_config()
+    cfg = recipe_config(f"vis_pretrain.steps={TEST_VIS_STEPS}")
     actor, train_params, eval_params, state, loc = recipe_setup(cfg)
-    state, bc_metrics = train_bc(cfg, actor, train_params, state)
+    state, bc_metrics = train_bc(cfg, actor, train_params, state, updates=TEST_BC_UPDATES)
     assert float(bc_metrics["bc/accuracy"]) > 0.7
-    state, _ = train_dagger(cfg, actor, train_params, state)
+    state, _ = train_dagger(cfg, actor, train_params, state, updates=TEST_DAGGER_UPDATES)
     greedy = evaluate_pool(actor, state.variables, loc, eval_params, jax.random.PRNGKey(5), greedy=True)
     success = float(greedy["success"].mean())
     shuffled = evaluate_pool(actor, state.variables, loc, with_shuffled_goals(eval_params), jax.random.PRNGKey(5),
