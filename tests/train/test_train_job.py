@@ -23,13 +23,20 @@ import numpy as np
 import pytest
 
 from memonav_jax.checkpoint import Checkpointer, CheckpointError
+from memonav_jax.train import __main__ as train_cli
 from memonav_jax.train import ahead as ahead_lib
 from memonav_jax.train import job as job_lib
-from memonav_jax.train import __main__ as train_cli
 from memonav_jax.train.__main__ import main as train_main
 from memonav_jax.train.ahead import CompiledOrJitted
-from tests.helpers import (TINY, assert_finite_tree, assert_trees_equal, latest_checkpoint, start_training,
-                           tiny_config, wait_for)
+from tests.helpers import (
+    TINY,
+    assert_finite_tree,
+    assert_trees_equal,
+    latest_checkpoint,
+    start_training,
+    tiny_config,
+    wait_for,
+)
 
 STAGES = "run.stages=[bc,ppo]"
 # `resumed` stops inside BC and lengthens it (BC >= 3); in PPO it stops after an update not saved (its 3rd, after a
