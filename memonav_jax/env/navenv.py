@@ -136,9 +136,26 @@ class NavEnv:
         return scene_model(self.template, scene_at(bank, scene_index))
 
     def distance(self, params: EnvParams, episode, goal_index, xy) -> jnp.ndarray:
-        """Geodesic distance (metres) from `xy` (2,) to goal `goal_index` of `episode`."""
+        """Geodesic distance (metres) from `xy` (2,) to goal `goal_index` of `episode`; () float32.
+
+        Physics can slide the agent into a pocket that the occupancy grid (inflated by the
+        navigation radius) calls blocked or cut off from the goal, where the field is inf.  There
+        the straight-line distance to the goal stands in, so the distance is always finite.
+        """
         field = params.pool.fields[episode, goal_index].astype(jnp.float32)
-        return geodesic.distance_at(field, xy)
+        geodesic_m = geodesic.distance_at(field, xy)
+        straight_m = jnp.linalg.norm(xy - params.pool.goals[episode, goal_index, :2])
+        return jnp.where(jnp.isfinite(geodesic_m), geodesic_m, straight_m)
+
+    def distance_after_move(self, params: EnvParams, ep: EpisodeState, xy) -> jnp.ndarray:
+        """The distance at `xy` (2,) after a move from `ep`; () float32.
+
+        Where the grid has no geodesic distance (a pocket it calls blocked), the distance before
+        the move is kept: the move pays no progress, and staying there counts as stuck.
+        """
+        field = params.pool.fields[ep.episode, ep.goal_index].astype(jnp.float32)
+        geodesic_m = geodesic.distance_at(field, xy)
+        return jnp.where(jnp.isfinite(geodesic_m), geodesic_m, ep.distance)
 
     def observe(self, params: EnvParams, ep: EpisodeState) -> dict:
         """The observation of the episode state `ep` (renders one panorama; pure)."""
@@ -228,7 +245,7 @@ class NavEnv:
         model = self.model_for(params, params.pool.scene_index[ep.episode])
         pose = motion.move(model, ep.pose, action, move_key, cfg.motion)
         walked = jnp.linalg.norm(pose[:2] - ep.pose[:2])
-        distance = self.distance(params, ep.episode, ep.goal_index, pose[:2])
+        distance = self.distance_after_move(params, ep, pose[:2])
         progress = jnp.maximum(ep.distance - distance, 0.0)
         stuck = jnp.where(jnp.abs(ep.distance - distance) < cfg.stuck_tolerance, ep.stuck + 1, 0)
 

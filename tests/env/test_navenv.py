@@ -138,3 +138,30 @@ def test_random_policy_100k_steps_stay_valid(world):
     assert num_envs * chunk * chunks >= 100_000
     assert bool(all_finite)
     assert float(worst_penetration) > -0.02
+
+
+def with_blocked_field(params, episode, goal_index):
+    """`params` whose pool field for (episode, goal_index) is inf everywhere (a pocket the grid
+    calls blocked, as physics can reach near furniture)."""
+    fields = params.pool.fields.at[episode, goal_index].set(jnp.inf)
+    return params.replace(pool=params.pool.replace(fields=fields))
+
+
+def test_a_move_into_a_blocked_pocket_keeps_the_distance_and_pays_no_progress(world):
+    env, params = world
+    state = env.reset_to(params, jnp.int32(3), jax.random.PRNGKey(0))
+    before = float(state.episode.distance)
+    assert np.isfinite(before)
+    out = env.step(with_blocked_field(params, 3, 0), state, jnp.int32(navenv.FORWARD), auto_reset=False,
+                   render=False)
+    assert float(out.episode.distance) == pytest.approx(before)
+    assert float(out.reward) == pytest.approx(env.config.slack_reward)
+    assert int(out.episode.stuck) == 1
+
+
+def test_the_distance_in_a_blocked_pocket_is_the_straight_line_to_the_goal(world):
+    env, params = world
+    xy = params.pool.start[4, :2] + jnp.array([0.3, -0.2])
+    got = env.distance(with_blocked_field(params, 4, 1), jnp.int32(4), jnp.int32(1), xy)
+    expected = jnp.linalg.norm(xy - params.pool.goals[4, 1, :2])
+    assert np.isfinite(float(got)) and float(got) == pytest.approx(float(expected), rel=1e-6)
