@@ -140,12 +140,12 @@ def pretrain_direction(actor: Actor, cfg: VisPretrainConfig, env_params: EnvPara
     log(step, metrics) is called every 100 steps and at the last, with `held_out_scores` on the
     episodes of `held_out` (the same views each time) when it is given."""
     state = new_state(actor, cfg, variables, key)
-    update = jax.jit(lambda s: direction_update(actor, cfg, env_params, s))
-    score = None if held_out is None else jax.jit(lambda s: held_out_scores(actor, cfg, s, held_out,
-                                                                            jax.random.PRNGKey(0)))
+    # The env params are arguments, not closed-over constants: XLA would embed the pool in the program.
+    update = jax.jit(lambda p, s: direction_update(actor, cfg, p, s))
+    score = jax.jit(lambda p, s: held_out_scores(actor, cfg, s, p, jax.random.PRNGKey(0)))
     for step in range(1, cfg.steps + 1):
-        state, metrics = update(state)
+        state, metrics = update(env_params, state)
         if log is not None and (step % 100 == 0 or step == cfg.steps):
-            metrics = {**metrics, **(score(state) if score else {})}
+            metrics = {**metrics, **(score(held_out, state) if held_out is not None else {})}
             log(step, {k: float(v) for k, v in metrics.items()})
     return state.variables

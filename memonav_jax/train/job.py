@@ -318,16 +318,17 @@ def run_pretrain(job: Job, loc_variables):
     start = 0
     if job.resume_for("pretrain"):
         state, start = job.restore("pretrain", state)
-    update = jax.jit(lambda s: pretrain.pretrain_update(job.actor.loc_net, optimizer, pcfg, cfg.env.panorama, job.train_bank, s))
-    recall = jax.jit(lambda v, k: pretrain.evaluate_recall(job.actor.loc_net, v, pcfg, cfg.env.panorama, job.val_bank, k))
+    # The scene banks are arguments, not closed-over constants: XLA would embed them in the program.
+    update = jax.jit(lambda b, s: pretrain.pretrain_update(job.actor.loc_net, optimizer, pcfg, cfg.env.panorama, b, s))
+    recall = jax.jit(lambda b, v, k: pretrain.evaluate_recall(job.actor.loc_net, v, pcfg, cfg.env.panorama, b, k))
     bar = progress_bar("pretrain", pcfg.steps, start)
     for step in range(start + 1, pcfg.steps + 1):
         job.count_update()
-        state, metrics = update(state)
+        state, metrics = update(job.train_bank, state)
         if step % cfg.run.log_every == 0 or step % pcfg.eval_every == 0 or step == pcfg.steps:
             metrics = dict(metrics)
             if step % pcfg.eval_every == 0 or step == pcfg.steps:
-                metrics["pretrain/val_recall_at_1"] = recall(state.variables, jax.random.PRNGKey(step))
+                metrics["pretrain/val_recall_at_1"] = recall(job.val_bank, state.variables, jax.random.PRNGKey(step))
             plain = job.log("pretrain", step, metrics)
             job.check_finite("pretrain", step, plain)
             bar.set_postfix(short_postfix(plain, ("pretrain/loss", "pretrain/val_recall_at_1")))

@@ -9,6 +9,7 @@ compilation cache compiles each once for the module.
 from __future__ import annotations
 
 import json
+from functools import partial
 from types import SimpleNamespace
 
 import jax
@@ -52,8 +53,9 @@ def setup(tmp_path_factory):
         job.logger.close()
     vcfg = cfg.vis_pretrain
     programs = SimpleNamespace(
-        update=jax.jit(lambda s: direction.direction_update(actor, vcfg, params, s)),
-        held_out=jax.jit(lambda s: direction.held_out_scores(actor, vcfg, s, val, jax.random.PRNGKey(0))),
+        update=partial(jax.jit(lambda p, s: direction.direction_update(actor, vcfg, p, s)), params),
+        held_out=partial(jax.jit(lambda p, s: direction.held_out_scores(actor, vcfg, s, p, jax.random.PRNGKey(0))),
+                         val),
         views=jax.jit(lambda k: direction.sample_views(actor, val, k, vcfg.batch)))
     return cfg, actor, params, val, job_lib.fresh_policy(cfg, jax.random.PRNGKey(0)), programs
 
