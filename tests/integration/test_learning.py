@@ -3,6 +3,8 @@ up-weighted, then DAgger) finds its goal, and stops near it rather than by a clo
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -113,12 +115,18 @@ def train_dagger(cfg, actor, params, state, updates: int = DAGGER_UPDATES, log=N
     return state, metrics
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _learner_rollout(actor, variables, loc_variables, params, carry):
+    """The policy's own sampled rollout of EVAL_STEPS steps (wrong STOPs end the episode): one
+    program for every policy and pool of the same shapes."""
+    return imitation.learner_segment(actor, variables, loc_variables, params, carry, jax.random.PRNGKey(7),
+                                     EVAL_STEPS, 0.0, "end")
+
+
 def stop_probability_by_distance(actor, state, params) -> dict:
     """stop/... diagnostics of the policy's own rollouts (no expert action executed)."""
     carry = actor.initial_carry(params, jax.random.PRNGKey(6), params.num_episodes)
-    run = jax.jit(lambda c: imitation.learner_segment(actor, state.variables, state.loc_variables, params, c,
-                                                      jax.random.PRNGKey(7), EVAL_STEPS, 0.0, "end"))
-    _, segment, _, _ = run(carry)
+    _, segment, _, _ = _learner_rollout(actor, state.variables, state.loc_variables, params, carry)
     distance = imitation.segment_distance(actor, params, segment.records)
     return metrics.stop_diagnostics(segment.stop_prob, segment.learner_action == STOP, distance,
                                     actor.env.config.success_distance, jnp.ones_like(distance, bool))
