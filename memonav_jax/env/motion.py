@@ -337,6 +337,8 @@ def move(model: mjx.Model, pose: jax.Array, action: jax.Array, key: jax.Array,
     cos, sin = jnp.cos(pose[2]), jnp.sin(pose[2])
     displacement = jnp.stack([cos * delta[0] - sin * delta[1], sin * delta[0] + cos * delta[1]])
     moved = translate(model, pose, displacement, cfg)
+    # a non-finite solve (never seen on CPU) leaves the agent where it was rather than poisoning the run
+    moved = jnp.where(jnp.all(jnp.isfinite(moved)), moved, pose[:2])
     xy = jnp.where(action == FORWARD, moved, pose[:2])
     yaw = wrap_angle(pose[2] + delta[2])
     return jnp.concatenate([xy, yaw[None]])

@@ -366,3 +366,11 @@ def test_move_rejects_batched_pose(template):
     model = mjx_model.scene_model(template, box_room(ROOM, num_boxes=NUM_BOXES))
     with pytest.raises(ValueError, match="move_batch"):
         motion.move(model, jnp.zeros((2, 3)), jnp.int32(1), jax.random.key(0))
+
+
+def test_a_non_finite_physics_result_leaves_the_agent_in_place(template, monkeypatch):
+    model = mjx_model.scene_model(template, box_room(ROOM, num_boxes=NUM_BOXES))
+    monkeypatch.setattr(motion, "translate", lambda *args: jnp.full((2,), jnp.nan))
+    pose = jnp.array([1.0, 1.5, 0.3], jnp.float32)
+    moved = motion.move(model, pose, jnp.int32(motion.FORWARD), jax.random.key(0), CFG)
+    np.testing.assert_allclose(np.asarray(moved), np.asarray(pose), atol=1e-6)
