@@ -5,7 +5,9 @@ writes per-dataset metrics (SR, SPL, PR, PPL and the reference code's PPL, with 
 intervals, mean steps, nodes and forgotten nodes; the STOP diagnostics "stop/..." of
 `evaluate.batch.stop_summary`: STOP precision and recall, P(STOP) by distance to the goal, the
 distance at which episodes stop) plus per-episode records; prints two markdown tables (navigation
-metrics, STOP diagnostics; one row per dataset).  The same --seed gives the same numbers.
+metrics, STOP diagnostics; one row per dataset).  The JSON also holds the evaluated config (the
+checkpoint's, with the evaluation's overrides) and the code's commit.  The same --seed gives the
+same numbers.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from tqdm import tqdm
 
 from memonav_jax.cli import entry_point, error_exit, parse_with_overrides, refusing
 from memonav_jax.env import metrics
+from memonav_jax.provenance import code_commit
 
 
 def parse_args(argv):
@@ -115,8 +118,9 @@ def main(argv=None) -> int:
                                                     args.seed, args.chunk, args.greedy, args.limit,
                                                     mesh if mesh.size > 1 else None)
             results[dataset_name(path)] = {"file": path, "summary": summary, "episodes": per_episode}
-    out = {"checkpoint": str(args.checkpoint), "seed": args.seed, "greedy": args.greedy, "noise": args.noise,
-           "forget": cfg.agent.forget_fraction if cfg.agent.forgetting else 0.0, "datasets": results}
+    out = {"checkpoint": str(args.checkpoint), "commit": code_commit(), "seed": args.seed, "greedy": args.greedy,
+           "noise": args.noise, "forget": cfg.agent.forget_fraction if cfg.agent.forgetting else 0.0,
+           "config": configlib.to_dict(cfg), "datasets": results}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1))
     summaries = {name: r["summary"] for name, r in results.items()}

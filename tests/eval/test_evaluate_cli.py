@@ -2,10 +2,12 @@
 bad episode files refused."""
 
 import json
+import subprocess
 
 import pytest
 
 from memonav_jax.evaluate.cli import main as evaluate_main
+from memonav_jax.provenance import COMMIT_ENV, code_commit
 from tests.fake_run import MAX_STEPS, write_fake_run
 
 pytestmark = pytest.mark.slow
@@ -33,6 +35,16 @@ def test_evaluate_cli_writes_metrics_and_table_reproducibly(fake_run, tmp_path, 
     assert sum(summary[f"stop/steps_{b}"] for b in ("lt_0.5m", "0.5_1m", "1_2m", "gt_2m")) == 2 * MAX_STEPS
     assert "STOP precision" in table and "| val_easy | – |" in table
     assert first["datasets"] == second["datasets"]
+    assert first["config"]["agent"]["forget_fraction"] == 0.5 and first["config"]["env"]["motion"]["noise"] is True
+    assert first["commit"] == code_commit() and first["commit"]  # this checkout's, or $MEMONAV_COMMIT
+
+
+def test_code_commit_prefers_the_environment_and_reads_git_otherwise(monkeypatch):
+    monkeypatch.setenv(COMMIT_ENV, "abc123")
+    assert code_commit() == "abc123"
+    monkeypatch.delenv(COMMIT_ENV)
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert code_commit().startswith(head) and len(head) == 40
 
 
 def test_evaluate_cli_refuses_bad_episode_files(fake_run, tmp_path, capsys):
