@@ -23,6 +23,7 @@ from memonav_jax.compilation import lighter_cpu_codegen
 from memonav_jax.xla_log import quiet_compile_alarms
 
 USAGE_STATUS = 2
+XLA_FAILURE_STATUS = 4  # XLA could not compile or run a program (out of memory, a compiler error)
 OVERRIDE_PATTERN = re.compile(r"^[A-Za-z_]\w*(?:\.\w+)*=")
 
 
@@ -68,6 +69,16 @@ def entry_point(main: Callable[..., int]) -> Callable[..., int]:
             return int(exc.code)
 
     return wrapped
+
+
+def xla_failure_message(failure: BaseException, backend: str, memory_advice: str, other_advice: str) -> str:
+    """One line for a `jax.errors.JaxRuntimeError`: XLA's words (shortened) and the advice that fits
+    them, `memory_advice` when the device ran out of memory, else `other_advice`."""
+    text = " ".join(str(failure).split())
+    detail = text if len(text) <= 400 else text[:400] + " ..."
+    if "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower():
+        return f"the {backend} ran out of memory ({detail}); {memory_advice}"
+    return f"XLA could not compile or run the program on the {backend} ({detail}); {other_advice}"
 
 
 def parse_with_overrides(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> argparse.Namespace:

@@ -22,7 +22,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from memonav_jax.cli import entry_point, error_exit, parse_with_overrides, refusing
+from memonav_jax.cli import XLA_FAILURE_STATUS, entry_point, error_exit, parse_with_overrides, refusing, xla_failure_message
 from memonav_jax.env import metrics
 from memonav_jax.provenance import code_commit
 
@@ -98,26 +98,20 @@ def evaluate_dataset(actor, variables, loc_variables, path: str, seed: int, chun
 @entry_point
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    from memonav_jax import configlib, parallel
-    from memonav_jax.acting.actor import Actor
-    from memonav_jax.acting.restore import load_policy
+    from memonav_jax import configlib
     from memonav_jax.checkpoint import CheckpointError
     from memonav_jax.env.episodes import EpisodeError
 
     for path in args.episodes:
         if not os.path.isfile(path):
             error_exit(f"episode file {path} does not exist")
-    with refusing(CheckpointError, configlib.ConfigError, EpisodeError, ValueError):
-        cfg, actor, variables, loc_variables = load_policy(args.checkpoint, args.step, evaluation_overrides(args))
-        mesh = parallel.make_mesh(args.devices)
-        if mesh.size > 1:
-            actor = Actor(actor.env, actor.cfg, mesh=mesh)
-        results = {}
-        for path in args.episodes:
-            summary, per_episode = evaluate_dataset(actor, variables, loc_variables, path,
-                                                    args.seed, args.chunk, args.greedy, args.limit,
-                                                    mesh if mesh.size > 1 else None)
-            results[dataset_name(path)] = {"file": path, "summary": summary, "episodes": per_episode}
+    try:
+        with refusing(CheckpointError, configlib.ConfigError, EpisodeError, ValueError):
+            cfg, results = evaluate_all(args)
+    except jax.errors.JaxRuntimeError as failure:
+        error_exit(xla_failure_message(failure, jax.default_backend(), f"lower --chunk (now {args.chunk})",
+                                       "--chunk or --devices change the program and may avoid it"),
+                   XLA_FAILURE_STATUS)
     out = {"checkpoint": str(args.checkpoint), "commit": code_commit(), "seed": args.seed, "greedy": args.greedy,
            "noise": args.noise, "forget": cfg.agent.forget_fraction if cfg.agent.forgetting else 0.0,
            "config": configlib.to_dict(cfg), "datasets": results}
@@ -126,6 +120,24 @@ def main(argv=None) -> int:
     summaries = {name: r["summary"] for name, r in results.items()}
     print(metrics.markdown_table(summaries) + "\n\n" + metrics.stop_markdown_table(summaries))
     return 0
+
+
+def evaluate_all(args):
+    """(the evaluated config, {dataset name: {"file", "summary", "episodes"}}) of the parsed args."""
+    from memonav_jax import parallel
+    from memonav_jax.acting.actor import Actor
+    from memonav_jax.acting.restore import load_policy
+
+    cfg, actor, variables, loc_variables = load_policy(args.checkpoint, args.step, evaluation_overrides(args))
+    mesh = parallel.make_mesh(args.devices)
+    if mesh.size > 1:
+        actor = Actor(actor.env, actor.cfg, mesh=mesh)
+    results = {}
+    for path in args.episodes:
+        summary, per_episode = evaluate_dataset(actor, variables, loc_variables, path, args.seed, args.chunk,
+                                                args.greedy, args.limit, mesh if mesh.size > 1 else None)
+        results[dataset_name(path)] = {"file": path, "summary": summary, "episodes": per_episode}
+    return cfg, results
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from memonav_jax.cli import entry_point, error_exit, parse_with_overrides, refusing
+from memonav_jax.cli import XLA_FAILURE_STATUS, entry_point, error_exit, parse_with_overrides, refusing, xla_failure_message
 
 EPILOG = """overrides: dotted config keys, e.g.  ppo.lr=3e-4  ppo.num_envs=64  agent.variant=vgm
 examples:
@@ -16,7 +16,11 @@ examples:
   python -m memonav_jax.train --config configs/quick.yaml --run-dir runs/quick
   python -m memonav_jax.train --run-dir runs/quick --resume     # continue a run with its own config
   python -m memonav_jax.train --run-dir runs/quick --resume bc.updates=500   # ... and a longer BC stage
-  python -m memonav_jax.train run.time_limit_s=3000             # checkpoint and stop after 50 min"""
+  python -m memonav_jax.train run.time_limit_s=3000             # checkpoint and stop after 50 min
+exit status: 0 done or stopped by run.time_limit_s; 2 bad input; 3 training diverged (NaN/inf);
+  4 XLA could not compile or run a program (out of memory, a compiler error); 130/143 SIGINT/SIGTERM.
+  Every non-zero status leaves the run's checkpoints as they were."""
+
 
 
 def parse_args(argv):
@@ -56,14 +60,16 @@ def main(argv=None) -> int:
 
     compilation.use_compilation_cache()
     parallel.initialize_distributed()
+    import jax
+
     try:
         with refusing(CheckpointError, ConfigError), refusing(job.TrainingDiverged, status=3):
             result = job.run(cfg, run_dir, resume=args.resume, tensorboard=not args.no_tensorboard)
+    except jax.errors.JaxRuntimeError as failure:
+        error_exit(job_failure_message(failure, run_dir, jax.default_backend()), XLA_FAILURE_STATUS)
     except job.Interrupted as stop:
-        if stop.step is None and (Path(run_dir) / "checkpoints").is_dir():  # it stopped at once: name the last one
-            from memonav_jax.checkpoint import Checkpointer
-
-            stop.step = Checkpointer(Path(run_dir) / "checkpoints", create=False).latest_step()
+        if stop.step is None:  # it stopped at once: name the last one
+            stop.step = latest_checkpoint_step(run_dir)
         print(interrupted_message(stop, run_dir), flush=True)
         return stop.exit_code
     if result is None:
@@ -72,6 +78,27 @@ def main(argv=None) -> int:
         return 0
     print(f"done: {run_dir}")
     return 0
+
+
+def job_failure_message(failure: BaseException, run_dir: str, backend: str) -> str:
+    """One line: what XLA refused, what to change, and that the run's checkpoints are untouched."""
+    latest = latest_checkpoint_step(run_dir)
+    kept = (f"the run's checkpoints are intact (latest: step {latest}); continue with: python -m memonav_jax.train "
+            f"--run-dir {run_dir} --resume KEY=VALUE" if latest is not None else "no checkpoint was written yet")
+    return xla_failure_message(
+        failure, backend,
+        f"lower the stage's num_envs (bc, dagger, ppo), raise ppo.minibatches, or set agent.compute_dtype=bfloat16; {kept}",
+        f"a setting that changes the program (agent.compute_dtype, agent.replay=scan, the stage's num_envs) may "
+        f"avoid it; {kept}")
+
+
+def latest_checkpoint_step(run_dir: str) -> int | None:
+    folder = Path(run_dir) / "checkpoints"
+    if not folder.is_dir():
+        return None
+    from memonav_jax.checkpoint import Checkpointer
+
+    return Checkpointer(folder, create=False).latest_step()
 
 
 def interrupted_message(stop, run_dir: str) -> str:

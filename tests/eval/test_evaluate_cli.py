@@ -4,6 +4,7 @@ bad episode files refused."""
 import json
 import subprocess
 
+import jax
 import pytest
 
 from memonav_jax.evaluate.cli import main as evaluate_main
@@ -59,3 +60,20 @@ def test_evaluate_cli_refuses_bad_episode_files(fake_run, tmp_path, capsys):
     assert evaluate_main(["--checkpoint", str(run), "--episodes", str(bad), "--out", str(tmp_path / "o.json")]) == 2
     err = capsys.readouterr().err
     assert "error:" in err and str(data["episodes"][0]["episode_id"]) in err
+
+
+def test_an_xla_failure_is_one_clear_line(fake_run, tmp_path, capsys, monkeypatch):
+    from memonav_jax.cli import XLA_FAILURE_STATUS
+    from memonav_jax.evaluate import cli as evaluate_cli
+
+    def failing(args):
+        raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 30GiB")
+
+    monkeypatch.setattr(evaluate_cli, "evaluate_all", failing)
+    run, dataset = fake_run
+    out = tmp_path / "o.json"
+    assert evaluate_main(["--checkpoint", str(run), "--episodes", str(dataset), "--chunk", "512",
+                          "--out", str(out)]) == XLA_FAILURE_STATUS
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "ran out of memory" in err and "--chunk (now 512)" in err
+    assert not out.exists()

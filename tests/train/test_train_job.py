@@ -305,6 +305,28 @@ def test_corrupted_checkpoint_is_a_clear_error(uninterrupted, tmp_path):
         job_lib.Job(tiny_job(PLAIN), copy, resume=True, tensorboard=False)
 
 
+@pytest.mark.parametrize("xla_says, cli_says", [
+    ("INVALID_ARGUMENT: Reshape input and output shapes must be the same, got 1x8x4 -> 1x8x4x32",
+     "XLA could not compile or run the program"),
+    ("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 9.1GiB", "ran out of memory"),
+])
+def test_an_xla_failure_is_one_clear_line_that_names_the_last_checkpoint(tmp_path, capsys, monkeypatch,
+                                                                         xla_says, cli_says):
+    def failing(cfg, run_dir, **_):
+        raise jax.errors.JaxRuntimeError(xla_says)
+
+    monkeypatch.setattr(job_lib, "run", failing)
+    args = ["--config", "configs/quick.yaml", "--run-dir", str(tmp_path), "--no-tensorboard"]
+    assert train_main(args) == train_cli.XLA_FAILURE_STATUS
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and cli_says in err and xla_says in err
+    assert "no checkpoint was written yet" in err and "Traceback" not in err
+    monkeypatch.setattr(train_cli, "latest_checkpoint_step", lambda run_dir: 7)
+    assert train_main(args) == train_cli.XLA_FAILURE_STATUS
+    assert f"latest: step 7); continue with: python -m memonav_jax.train --run-dir {tmp_path} --resume" in \
+        capsys.readouterr().err
+
+
 def test_bad_override_is_refused_before_compiling(tmp_path, capsys):
     assert train_main(["--run-dir", str(tmp_path), "ppo.lrr=1"]) == 2
     assert "did you mean 'ppo.lr'" in capsys.readouterr().err
