@@ -155,28 +155,38 @@ class MLP(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jnp.ndarray, shared: jnp.ndarray | None = None) -> jnp.ndarray:
+    def __call__(self, x: jnp.ndarray, shared: jnp.ndarray | None = None,
+                 scalars: jnp.ndarray | None = None) -> jnp.ndarray:
         """x (..., D_in) -> (..., features[-1]).
 
         shared: optional (B, D_s) input common to every row of x (B, N, D_in); the result is the
         MLP of concat([x, broadcast(shared)], -1), with the first layer's shared half computed once
         per env instead of once per row (same parameters as the concatenated call).
+        scalars: optional (..., S) columns between x and shared, S small: their share of the first
+        layer is S scaled rows of its kernel added to x's product, so x's matrix product keeps
+        D_in columns (same parameters and result as concatenating them).
         """
         for i, width in enumerate(self.features):
-            if i == 0 and shared is not None:
-                x = self._first_layer_with_shared(x, shared, width)
+            if i == 0 and (shared is not None or scalars is not None):
+                x = self._first_layer_with_extras(x, shared, scalars, width)
             else:
                 x = nn.Dense(width, dtype=self.dtype, name=f"dense{i}")(x)
             if i < len(self.features) - 1 or self.final_relu:
                 x = nn.relu(x)
         return x
 
-    def _first_layer_with_shared(self, x, shared, width):
-        rows = x.shape[-1]
-        kernel, bias = Projection(rows + shared.shape[-1], width, nn.initializers.lecun_normal(), name="dense0")()
+    def _first_layer_with_extras(self, x, shared, scalars, width):
+        rows, num_scalars = x.shape[-1], 0 if scalars is None else scalars.shape[-1]
+        shared_rows = 0 if shared is None else shared.shape[-1]
+        kernel, bias = Projection(rows + num_scalars + shared_rows, width, nn.initializers.lecun_normal(),
+                                  name="dense0")()
         kernel, bias = kernel.astype(self.dtype), bias.astype(self.dtype)
-        common = shared.astype(self.dtype) @ kernel[rows:] + bias
-        return x.astype(self.dtype) @ kernel[:rows] + common[:, None]
+        out = x.astype(self.dtype) @ kernel[:rows] + bias
+        for j in range(num_scalars):
+            out = out + scalars[..., j:j + 1].astype(self.dtype) * kernel[rows + j]
+        if shared is not None:
+            out = out + (shared.astype(self.dtype) @ kernel[rows + num_scalars:])[:, None]
+        return out
 
 
 class MemoNavNet(nn.Module):
@@ -287,20 +297,18 @@ class MemoNavNet(nn.Module):
         adjacency = jax.vmap(graph_memory.retained_adjacency)(mem)
         time_code = sinusoidal_time_encoding(step[:, None] - mem.last_visit, self.cfg.embed_dim,
                                              self.cfg.time_table)
-        node_input, fusion_extra = mem.features + time_code, []
+        s_cur = s_node = None
         if self.cfg.goal_match:
             s_cur, s_node = goal_match_inputs(match[0], match[1], mem.features, mask)
-            node_input = jnp.concatenate([node_input, s_node[..., None].astype(node_input.dtype)], axis=-1)
-            fusion_extra = [s_cur[:, None]]
-        nodes = self.goal_fusion(node_input, shared=e_goal)
+            s_cur, s_node = s_cur[:, None], s_node[..., None]
+        nodes = self.goal_fusion(mem.features + time_code, shared=e_goal, scalars=s_node)
         nodes_out, ltm_out = self._working_memory(nodes, adjacency, mask, mem.last_visit, ltm,
                                                   episode_start, train)
         keys, key_mask = self._decoder_keys(nodes_out + time_code, ltm_out, mask)
         f_goal, goal_attention = self.goal_decoder(e_goal, keys, key_mask, train)
         f_cur, _ = self.cur_decoder(e_cur, keys, key_mask, train)
         goal_attention = goal_attention[:, 1:] if self.cfg.ltm_is_key else goal_attention
-        x = self.fusion(jnp.concatenate([f_cur, f_goal, e_cur] + [s.astype(e_cur.dtype) for s in fusion_extra],
-                                        axis=-1))
+        x = self.fusion(jnp.concatenate([f_cur, f_goal, e_cur], axis=-1), scalars=s_cur)
         return MapFeatures(x=x, f_cur=f_cur, f_goal=f_goal, goal_attention=goal_attention.astype(jnp.float32),
                            ltm_out=ltm_out.astype(jnp.float32))
 

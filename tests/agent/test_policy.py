@@ -285,6 +285,21 @@ def test_mlp_with_a_shared_input_equals_the_concatenated_call():
     np.testing.assert_allclose(mlp.apply(params, x, shared=shared), mlp.apply(params, full), rtol=1e-5, atol=1e-6)
 
 
+def test_mlp_with_scalar_columns_equals_the_concatenated_call():
+    """The goal_match similarities enter as scalar columns: same parameters and outputs as the
+    concatenation, with or without a shared input after them."""
+    mlp = policy.MLP((16, 8))
+    x = jax.random.normal(jax.random.PRNGKey(1), (3, 5, 12))
+    scalars = jax.random.normal(jax.random.PRNGKey(3), (3, 5, 2))
+    shared = jax.random.normal(jax.random.PRNGKey(2), (3, 4))
+    for given in ({"scalars": scalars}, {"scalars": scalars, "shared": shared}):
+        parts = [x, scalars] + ([jnp.broadcast_to(shared[:, None], (3, 5, 4))] if "shared" in given else [])
+        full = jnp.concatenate(parts, -1)
+        params = mlp.init(jax.random.PRNGKey(0), full)
+        chex.assert_trees_all_equal(params, mlp.init(jax.random.PRNGKey(0), x, **given))
+        np.testing.assert_allclose(mlp.apply(params, x, **given), mlp.apply(params, full), rtol=1e-5, atol=1e-5)
+
+
 def test_network_equals_the_pipeline_assembled_by_hand():
     cfg = MASK_CONFIGS["full_dense"]
     variables, obs, state = variables_of(cfg), random_obs(1), filled_state(cfg, 2)
