@@ -96,16 +96,23 @@ class VisPretrainConfig:
 
     steps: updates, each on `batch` fresh random reachable poses (0 = off); lr: Adam's rate;
     head_width: the width of the two hidden layers of the head that is dropped afterwards.
+    near_coef: weight of a second target, whether the goal is within env.success_distance (binary
+    cross-entropy; 0 = off); near_share: the share of each batch's poses drawn there (the class
+    is rare among uniform poses).
     """
 
     steps: int = 0
     batch: int = 256
     lr: float = 3e-3
     head_width: int = 64
+    near_coef: float = 0.0
+    near_share: float = 0.0
 
     def __post_init__(self):
-        _non_negative("vis_pretrain", self, "steps")
+        _non_negative("vis_pretrain", self, "steps", "near_coef")
         _positive("vis_pretrain", self, "batch", "lr", "head_width")
+        if not 0.0 <= self.near_share <= 1.0:
+            raise ValueError(f"vis_pretrain.near_share must lie in [0, 1], got {self.near_share}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,6 +7,10 @@ step.  Behaviour cloning alone sees the expert's own states, where the direction
 and the previous action predicts the next: there F_vis learns little of where the goal lies
 (docs/RESULTS.md, "Learning on a trivial scene").  The head is dropped afterwards; only F_vis's
 parameters (and its input statistics) change.
+
+With `near_coef > 0` the head also reads whether the goal lies within the env's success radius
+(a third output, a logit trained by binary cross-entropy), and `near_share` of each batch's poses
+are drawn there, so that F_vis carries what STOP needs as well as where to turn.
 """
 
 from __future__ import annotations
@@ -29,15 +33,32 @@ from memonav_jax.train import losses
 
 
 class DirectionHead(nn.Module):
-    """[e_cur, e_goal] (B, 2D) -> (B, 2) through two ReLU layers of `width`."""
+    """[e_cur, e_goal] (B, 2D) -> (B, outputs) through two ReLU layers of `width`: (cos, sin) of the
+    path's direction, and with outputs 3 the logit of "the goal is within the success radius"."""
 
     width: int
+    outputs: int = 2
 
     @nn.compact
     def __call__(self, x):
         for _ in range(2):
             x = nn.relu(nn.Dense(self.width)(x))
-        return nn.Dense(2)(x)
+        return nn.Dense(self.outputs)(x)
+
+
+def head_outputs(cfg: VisPretrainConfig) -> int:
+    return 3 if cfg.near_coef > 0 else 2
+
+
+@struct.dataclass
+class Views:
+    """A batch of pretraining views: obs (B, ...) the current and goal panoramas, offset (B,) the
+    path's direction relative to the heading (radians), distance (B,) the geodesic distance to the
+    goal (metres)."""
+
+    obs: ImageObservation
+    offset: jnp.ndarray
+    distance: jnp.ndarray
 
 
 @struct.dataclass
@@ -52,13 +73,19 @@ class DirectionState:
     key: jnp.ndarray
 
 
-def reachable_poses(env_params: EnvParams, episode, key) -> jnp.ndarray:
+def reachable_poses(env_params: EnvParams, episode, key, within: float | None = None) -> jnp.ndarray:
     """(n, 3) random poses [x, y, yaw]: for each episode (n,) a uniform cell where its first goal's
-    distance field is finite (reachable), jittered within the cell, and a uniform yaw."""
+    distance field is finite (reachable), and below `within` metres when given (any reachable cell
+    where no cell is that near), jittered within the cell, and a uniform yaw."""
     k_cell, k_jitter, k_yaw = jax.random.split(key, 3)
     fields = env_params.pool.fields[episode, 0]  # (n, G0, G1)
     n, g0, g1 = fields.shape
-    logits = jnp.where(jnp.isfinite(fields.reshape(n, -1).astype(jnp.float32)), 0.0, -jnp.inf)
+    flat = fields.reshape(n, -1).astype(jnp.float32)
+    usable = jnp.isfinite(flat)
+    if within is not None:
+        near = usable & (flat < within)
+        usable = jnp.where(near.any(axis=1, keepdims=True), near, usable)
+    logits = jnp.where(usable, 0.0, -jnp.inf)
     cell = jax.random.categorical(k_cell, logits)
     index = jnp.stack([cell // g1, cell % g1], axis=-1).astype(jnp.float32)
     xy = (index + jax.random.uniform(k_jitter, (n, 2))) * GRID_CELL
@@ -66,24 +93,52 @@ def reachable_poses(env_params: EnvParams, episode, key) -> jnp.ndarray:
     return jnp.concatenate([xy, yaw], axis=-1)
 
 
-def sample_views(actor: Actor, env_params: EnvParams, key, batch: int):
-    """`batch` random reachable poses -> (ImageObservation (batch, ...), offset (batch,) radians)."""
+def sample_views(actor: Actor, env_params: EnvParams, key, batch: int, near_share: float = 0.0) -> Views:
+    """`batch` random reachable poses, the first round(near_share · batch) of them where the goal
+    lies within the env's success radius -> Views (batch, ...)."""
     k_episode, k_pose = jax.random.split(key)
     episode = jax.random.randint(k_episode, (batch,), 0, env_params.pool.goals.shape[0])
     pose = reachable_poses(env_params, episode, k_pose)
+    success = actor.env.config.success_distance
+    num_near = int(round(near_share * batch))
+    if num_near:
+        near = reachable_poses(env_params, episode[:num_near], jax.random.fold_in(k_pose, 1), within=success)
+        pose = pose.at[:num_near].set(near)
     obs = jax.vmap(actor.env.observation_at, in_axes=(None, 0, None, 0, None))(env_params, episode, 0, pose, 0)
-    expert = geodesic.expert_for(actor.env.config.success_distance)
-    offset = jax.vmap(lambda e, p: geodesic.best_heading_offset(env_params.pool.fields[e, 0], p, expert))(
-        episode, pose)
-    return ImageObservation.from_dict(obs), offset
+    expert = geodesic.expert_for(success)
+    fields = env_params.pool.fields[episode, 0]
+    offset = jax.vmap(lambda f, p: geodesic.best_heading_offset(f, p, expert))(fields, pose)
+    distance = jax.vmap(lambda f, p: geodesic.distance_at(f, p[:2]))(fields, pose)
+    return Views(ImageObservation.from_dict(obs), offset, distance)
 
 
 def predict(actor: Actor, cfg: VisPretrainConfig, variables: dict, head: dict, obs: ImageObservation):
-    """The head's (cos, sin) (B, 2) from F_vis of obs's current and goal panoramas."""
+    """The head's outputs (B, 2 or 3): (cos, sin), then the near logit when cfg.near_coef > 0, from
+    F_vis of obs's current and goal panoramas."""
     batch = obs.current.rgb.shape[0]
     both = policy.encode_panoramas(variables, actor.cfg, jnp.concatenate([obs.current.rgb, obs.goal.rgb]),
                                    jnp.concatenate([obs.current.depth, obs.goal.depth]))
-    return DirectionHead(cfg.head_width).apply(head, jnp.concatenate([both[:batch], both[batch:]], axis=-1))
+    return DirectionHead(cfg.head_width, head_outputs(cfg)).apply(
+        head, jnp.concatenate([both[:batch], both[batch:]], axis=-1))
+
+
+def pretraining_loss(cfg: VisPretrainConfig, pred, views: Views, success_distance: float):
+    """bearing loss of pred[:, :2], plus near_coef × the binary cross-entropy of pred[:, 2] against
+    distance < success_distance when near_coef > 0 -> ()."""
+    loss = losses.bearing_loss(pred[:, :2], views.offset)
+    if cfg.near_coef > 0:
+        near = (views.distance < success_distance).astype(jnp.float32)
+        loss = loss + cfg.near_coef * optax.sigmoid_binary_cross_entropy(pred[:, 2], near).mean()
+    return loss
+
+
+def scores(cfg: VisPretrainConfig, pred, views: Views, success_distance: float, prefix: str) -> dict:
+    """{prefix + "within_45deg"}, and with the near head {prefix + "near_accuracy"} (the share of
+    views whose logit's sign says rightly whether the goal is within the success radius)."""
+    out = {f"{prefix}within_45deg": within_45deg(pred[:, :2], views.offset)}
+    if cfg.near_coef > 0:
+        out[f"{prefix}near_accuracy"] = jnp.mean((pred[:, 2] > 0) == (views.distance < success_distance))
+    return out
 
 
 def optimizer(cfg: VisPretrainConfig) -> optax.GradientTransformation:
@@ -93,29 +148,32 @@ def optimizer(cfg: VisPretrainConfig) -> optax.GradientTransformation:
 def new_state(actor: Actor, cfg: VisPretrainConfig, variables: dict, key) -> DirectionState:
     """A fresh carry for the policy variables `variables` (a new head, Adam over F_vis + head)."""
     k_head, key = jax.random.split(key)
-    head = DirectionHead(cfg.head_width).init(k_head, jnp.zeros((1, 2 * actor.cfg.embed_dim), jnp.float32))
+    head = DirectionHead(cfg.head_width, head_outputs(cfg)).init(
+        k_head, jnp.zeros((1, 2 * actor.cfg.embed_dim), jnp.float32))
     trained = (variables["params"]["visual_encoder"], head)
     return DirectionState(variables, head, optimizer(cfg).init(trained), jnp.int32(0), key)
 
 
 def direction_update(actor: Actor, cfg: VisPretrainConfig, env_params: EnvParams, state: DirectionState):
-    """One step on a fresh batch of views -> (state, {"vis_pretrain/loss", "vis_pretrain/within_45deg"})."""
+    """One step on a fresh batch of views -> (state, {"vis_pretrain/loss", "vis_pretrain/within_45deg",
+    and "vis_pretrain/near_accuracy" with the near head})."""
     key, k_views = jax.random.split(state.key)
-    obs, offset = sample_views(actor, env_params, k_views, cfg.batch)
-    stats = actor.updated_input_stats(state.variables["batch_stats"], obs)
+    views = sample_views(actor, env_params, k_views, cfg.batch, cfg.near_share)
+    stats = actor.updated_input_stats(state.variables["batch_stats"], views.obs)
+    success = actor.env.config.success_distance
 
     def loss_of(trained):
         vis, head = trained
         variables = {"params": {**state.variables["params"], "visual_encoder": vis}, "batch_stats": stats}
-        pred = predict(actor, cfg, variables, head, obs)
-        return losses.bearing_loss(pred, offset), pred
+        pred = predict(actor, cfg, variables, head, views.obs)
+        return pretraining_loss(cfg, pred, views, success), pred
 
     trained = (state.variables["params"]["visual_encoder"], state.head)
     (loss, pred), grads = jax.value_and_grad(loss_of, has_aux=True)(trained)
     updates, opt_state = optimizer(cfg).update(grads, state.opt_state, trained)
     vis, head = optax.apply_updates(trained, updates)
     variables = {"params": {**state.variables["params"], "visual_encoder": vis}, "batch_stats": stats}
-    metrics = {"vis_pretrain/loss": loss, "vis_pretrain/within_45deg": within_45deg(pred, offset)}
+    metrics = {"vis_pretrain/loss": loss, **scores(cfg, pred, views, success, "vis_pretrain/")}
     return DirectionState(variables, head, opt_state, state.step + 1, key), metrics
 
 
@@ -126,12 +184,14 @@ def within_45deg(pred: jnp.ndarray, offset: jnp.ndarray) -> jnp.ndarray:
 
 
 def held_out_scores(actor: Actor, cfg: VisPretrainConfig, state: DirectionState, env_params: EnvParams, key):
-    """{"vis_pretrain/val_loss", "vis_pretrain/val_within_45deg"} of the head on `cfg.batch` random
-    views of `env_params`'s episodes (e.g. the val houses'), without an update."""
-    obs, offset = sample_views(actor, env_params, key, cfg.batch)
-    pred = predict(actor, cfg, state.variables, state.head, obs)
-    return {"vis_pretrain/val_loss": losses.bearing_loss(pred, offset),
-            "vis_pretrain/val_within_45deg": within_45deg(pred, offset)}
+    """{"vis_pretrain/val_loss", "vis_pretrain/val_within_45deg" (and "vis_pretrain/val_near_accuracy")}
+    of the head on `cfg.batch` random views of `env_params`'s episodes (e.g. the val houses'),
+    drawn as in training (`near_share`), without an update."""
+    views = sample_views(actor, env_params, key, cfg.batch, cfg.near_share)
+    pred = predict(actor, cfg, state.variables, state.head, views.obs)
+    success = actor.env.config.success_distance
+    return {"vis_pretrain/val_loss": pretraining_loss(cfg, pred, views, success),
+            **scores(cfg, pred, views, success, "vis_pretrain/val_")}
 
 
 def pretrain_direction(actor: Actor, cfg: VisPretrainConfig, env_params: EnvParams, variables: dict, key,

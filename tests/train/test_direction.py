@@ -41,6 +41,35 @@ def test_poses_fall_on_cells_where_the_goal_is_reachable():
     assert np.all(np.abs(pose[:, 2]) <= np.pi)
 
 
+def test_near_poses_fall_on_cells_nearer_than_the_bound_where_there_are_any():
+    fields = np.full((2, 1, 6, 5), np.inf, np.float32)
+    fields[0, 0, 1, 3], fields[0, 0, 4, 0] = 0.5, 3.0  # episode 0: one cell within 1 m
+    fields[1, 0, 2, 2] = 2.0  # episode 1: none, so any reachable cell
+    params = SimpleNamespace(pool=SimpleNamespace(fields=jnp.asarray(fields)))
+    pose = np.asarray(direction.reachable_poses(params, jnp.array([0, 1] * 50), jax.random.PRNGKey(0), within=1.0))
+    cells = np.floor(pose[:, :2] / GRID_CELL).astype(int)
+    assert {tuple(c) for c in cells[0::2]} == {(1, 3)} and {tuple(c) for c in cells[1::2]} == {(2, 2)}
+
+
+@pytest.mark.parametrize("near_coef", [0.0, 0.5])
+def test_the_loss_adds_the_near_cross_entropy_only_when_asked(near_coef):
+    cfg = direction.VisPretrainConfig(near_coef=near_coef, near_share=0.5)
+    pred = jnp.array([[1.0, 0.0, 2.0], [0.0, 1.0, -1.0], [0.6, 0.8, 0.5]], jnp.float32)
+    views = direction.Views(obs=None, offset=jnp.array([0.0, 0.0, 0.9]), distance=jnp.array([0.5, 0.2, 3.0]))
+    bearing = float(losses.bearing_loss(pred[:, :2], views.offset))
+    near, logit = np.array([1.0, 1.0, 0.0]), np.array([2.0, -1.0, 0.5])
+    bce = np.mean(np.log1p(np.exp(-logit)) * near + np.log1p(np.exp(logit)) * (1 - near))
+    want = bearing + near_coef * bce
+    np.testing.assert_allclose(direction.pretraining_loss(cfg, pred, views, 1.0), want, rtol=1e-6)
+    got = direction.scores(cfg, pred, views, 1.0, "p/")
+    assert float(got["p/within_45deg"]) == pytest.approx(2 / 3)  # the second is 90° off, the third 1.6°
+    assert ("p/near_accuracy" in got) == (near_coef > 0)
+    if near_coef:
+        assert float(got["p/near_accuracy"]) == pytest.approx(1 / 3)  # right: the first only
+    with pytest.raises(ValueError, match="near_share must lie in"):
+        direction.VisPretrainConfig(near_share=1.5)
+
+
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     """The job's actor, BC's first pool (what the job pretrains on), the val pool (its held-out
@@ -64,7 +93,8 @@ def setup(tmp_path_factory):
 def test_the_labels_are_the_paths_direction_at_the_sampled_views(setup):
     cfg, actor, _, val, _, programs = setup
     key, batch = jax.random.PRNGKey(3), cfg.vis_pretrain.batch
-    obs, offset = programs.views(key)
+    views = programs.views(key)
+    obs, offset = views.obs, views.offset
     assert obs.current.rgb.shape == (batch, 8, 32, 3) and obs.goal.rgb.shape == (batch, 8, 32, 3)
     k_episode, k_pose = jax.random.split(key)
     episode = jax.random.randint(k_episode, (batch,), 0, val.pool.goals.shape[0])
@@ -74,6 +104,17 @@ def test_the_labels_are_the_paths_direction_at_the_sampled_views(setup):
     want = [offset_at(e, p) for e, p in zip(episode, pose)]  # one view at a time
     np.testing.assert_allclose(offset, want, atol=1e-6)
     np.testing.assert_array_equal(obs.goal.rgb, val.goal_rgb[episode, 0])
+    distance_at = jax.jit(lambda e, p: geodesic.distance_at(val.pool.fields[e, 0], p[:2]))
+    np.testing.assert_allclose(views.distance, [distance_at(e, p) for e, p in zip(episode, pose)], rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_near_share_puts_that_share_of_the_views_within_the_success_radius(setup):
+    cfg, actor, _, val, _, _ = setup
+    views = jax.jit(lambda k: direction.sample_views(actor, val, k, 8, near_share=0.5))(jax.random.PRNGKey(4))
+    radius = actor.env.config.success_distance + GRID_CELL  # a cell's centre below the radius, the pose within it
+    assert np.all(np.asarray(views.distance[:4]) < radius)
+    assert np.all(np.isfinite(np.asarray(views.distance)))
 
 
 @pytest.mark.slow
@@ -121,7 +162,8 @@ def test_held_out_scores_are_the_heads_scores_on_the_views_of_the_given_episodes
     cfg, actor, _, _, variables, programs = setup
     state = direction.new_state(actor, cfg.vis_pretrain, variables, jax.random.PRNGKey(1))
     scores = programs.held_out(state)  # on the val pool's views of key 0
-    obs, offset = programs.views(jax.random.PRNGKey(0))
+    views = programs.views(jax.random.PRNGKey(0))
+    obs, offset = views.obs, views.offset
     pred = jax.jit(lambda s, o: direction.predict(actor, cfg.vis_pretrain, s.variables, s.head, o))(state, obs)
     error = np.degrees(np.abs(np.angle(np.exp(1j * (np.arctan2(pred[:, 1], pred[:, 0]) - offset)))))
     np.testing.assert_allclose(scores["vis_pretrain/val_within_45deg"], np.mean(error < 45.0))
