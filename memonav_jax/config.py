@@ -304,6 +304,19 @@ class Config:
                                  f"(or {stage}.bearing_coef=0)")
 
 
+def stage_lengths(cfg: Config) -> dict[str, int]:
+    """{stage: its steps or updates} for every stage, run or not."""
+    return {"pretrain": cfg.pretrain.steps, "bc": cfg.bc.updates, "dagger": cfg.dagger.updates, "ppo": cfg.ppo.updates}
+
+
+def env_steps_per_update(cfg: Config, stage: str) -> int | None:
+    """Env-steps one update of `stage` takes (envs × steps per env), None for a stage without envs."""
+    section = getattr(cfg, stage, None)
+    num_envs = getattr(section, "num_envs", None)
+    steps = getattr(section, "clip_len", None) or getattr(section, "rollout_len", None)
+    return num_envs * steps if num_envs and steps else None
+
+
 def load_config(path: str | None = None, overrides: tuple[str, ...] | list[str] = ()) -> Config:
     """The config from a YAML file (or the defaults when `path` is None) with dotted overrides.
 

@@ -112,16 +112,13 @@ def stage_layout(config_path: Path | None) -> dict[str, tuple[int, int]]:
     """{stage: (first global step, env-steps per update)} of a run's config (see `env_steps`)."""
     if config_path is None:
         return {}
-    from memonav_jax.config import load_config
-    from memonav_jax.train.job import stage_lengths
+    from memonav_jax.config import env_steps_per_update, load_config, stage_lengths
 
     cfg = load_config(str(config_path), [])
-    rate = {"pretrain": 0, "bc": cfg.bc.num_envs * cfg.bc.clip_len,
-            "dagger": cfg.dagger.num_envs * cfg.dagger.rollout_len, "ppo": cfg.ppo.num_envs * cfg.ppo.rollout_len}
     layout, offset = {}, 0
     lengths = stage_lengths(cfg)
     for stage in cfg.run.stages:
-        layout[stage] = (offset, rate[stage])
+        layout[stage] = (offset, env_steps_per_update(cfg, stage) or 0)
         offset += lengths[stage]
     return layout
 

@@ -28,7 +28,7 @@ from memonav_jax.acting.actor import Actor
 from memonav_jax.acting.replay import replay_mode
 from memonav_jax.agent import policy
 from memonav_jax.checkpoint import Checkpointer, CheckpointError
-from memonav_jax.config import Config
+from memonav_jax.config import Config, env_steps_per_update, stage_lengths
 from memonav_jax.evaluate.batch import evaluate_pool
 from memonav_jax.train import bc, dagger, direction, ppo, pretrain
 from memonav_jax.train.ahead import AheadCompiler, safe_to_compile_ahead
@@ -51,10 +51,6 @@ POOL_PURPOSE = {"bc": 2, "ppo": 3, "dagger": 5}  # seeds the stages' pool rounds
 BOOKKEEPING_KEYS = frozenset({"run.log_every", "run.checkpoint_every", "run.time_limit_s", "run.compile_ahead",
                               "eval.every"})
 POLICY_STAGES = ("bc", "dagger", "ppo")
-
-
-def stage_lengths(cfg: Config) -> dict[str, int]:
-    return {"pretrain": cfg.pretrain.steps, "bc": cfg.bc.updates, "dagger": cfg.dagger.updates, "ppo": cfg.ppo.updates}
 
 
 def changed_keys(old: dict, new: dict, prefix: str = "") -> set[str]:
@@ -551,9 +547,7 @@ class Meter:
 
     def __init__(self, stage: str, cfg: Config):
         self.stage, self.cfg, self.tick, self.timings = stage, cfg, time.perf_counter(), {}
-        self.steps_per_update = {"bc": cfg.bc.num_envs * cfg.bc.clip_len,
-                                 "dagger": cfg.dagger.num_envs * cfg.dagger.rollout_len,
-                                 "ppo": cfg.ppo.num_envs * cfg.ppo.rollout_len}[stage]
+        self.steps_per_update = env_steps_per_update(cfg, stage)
 
     def complete(self, job: Job, update: int, total: int, state: TrainState, metrics: dict) -> dict:
         logged = update % self.cfg.run.log_every == 0 or update == total

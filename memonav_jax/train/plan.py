@@ -4,20 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from memonav_jax.config import Config
+from memonav_jax.config import Config, env_steps_per_update
 
 # On a CPU, a config above either size is one meant for an accelerator (the default is ≈ 60 M
 # env-steps of 64×252 panoramas; configs/quick.yaml is ≈ 50 k env-steps of 16×63).
 CPU_ENV_STEPS = 1_000_000
 CPU_PANORAMA_PIXELS = 32 * 128
-
-
-def env_steps_per_update(cfg: Config, stage: str) -> int | None:
-    """Env-steps one update of `stage` takes (envs × steps per env), None for a stage without envs."""
-    section = getattr(cfg, stage, None)
-    num_envs = getattr(section, "num_envs", None)
-    steps = getattr(section, "clip_len", None) or getattr(section, "rollout_len", None)
-    return num_envs * steps if num_envs and steps else None
 
 
 def stage_lines(cfg: Config, lengths: dict[str, int], resume_meta: dict | None) -> list[str]:

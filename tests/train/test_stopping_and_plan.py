@@ -10,7 +10,7 @@ import signal
 import jax
 import pytest
 
-from memonav_jax.config import load_config
+from memonav_jax.config import load_config, stage_lengths
 from memonav_jax.train import job as job_lib
 from memonav_jax.train.logging import RunLogger, drop_records_after
 from memonav_jax.train.plan import cpu_warning, plan_lines, scene_generation_note
@@ -34,7 +34,7 @@ def test_a_signal_before_training_stops_at_once_and_one_during_training_is_a_req
 
 def test_plan_names_devices_run_dir_and_each_stage_with_env_steps(tmp_path):
     cfg = load_config("configs/quick.yaml")
-    lines = plan_lines(cfg, tmp_path, jax.devices(), job_lib.stage_lengths(cfg))
+    lines = plan_lines(cfg, tmp_path, jax.devices(), stage_lengths(cfg))
     text = "\n".join(lines)
     assert "devices: 1 × cpu" in text and f"run dir: {tmp_path}" in text
     bc_envs = cfg.bc.num_envs * cfg.bc.clip_len
@@ -46,8 +46,8 @@ def test_plan_names_devices_run_dir_and_each_stage_with_env_steps(tmp_path):
 
 def test_plan_points_a_cpu_user_of_the_default_config_to_the_quick_one():
     cfg = load_config(None)
-    assert "configs/quick.yaml" in cpu_warning(cfg, job_lib.stage_lengths(cfg))
-    resumed = plan_lines(cfg, "runs/x", jax.devices(), job_lib.stage_lengths(cfg), {"stage": "bc", "stage_update": 7})
+    assert "configs/quick.yaml" in cpu_warning(cfg, stage_lengths(cfg))
+    resumed = plan_lines(cfg, "runs/x", jax.devices(), stage_lengths(cfg), {"stage": "bc", "stage_update": 7})
     assert any("pretrain" in x and "(done)" in x for x in resumed)
     assert any("resuming after update 7" in x for x in resumed)
 
