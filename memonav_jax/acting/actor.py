@@ -4,8 +4,9 @@ A segment stores, per step, only what replays it (DESIGN.md "PPO storage"): the 
 indices (the panorama is re-rendered from them), the frozen F_loc embedding (the memory is rebuilt
 from it), the flags and the PPO quantities — never a 100×512 memory per step.  The agent state at
 the segment start is kept once.  With agent.goal_match the goal's F_loc embedding (obs.goal_loc)
-is not stored either: rollouts read it from a pool table (`goal_loc_table`), replays encode each
-distinct goal of the segment once (F_loc is frozen, so both equal the per-step value).
+is not stored either: F_loc embeds the goal panorama beside the current one, at each decision of
+a rollout and over the re-rendered observations of a replay (F_loc is frozen, so both give the
+same per-step value).
 
 The env's observation dict becomes the agent's typed observation here (`Actor.observation`).
 """
@@ -147,30 +148,22 @@ class Actor:
         encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
         return goal_cache.pool_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth)
 
-    def goal_loc_table(self, loc_variables, env_params: EnvParams, steps: int, batch: int):
-        """Every pool goal's F_loc embedding (P, K, D) for `steps` × `batch` decisions, or None when
-        agent.goal_match is off or F_loc on each decision's goal is cheaper (P·K > steps·batch)."""
-        num_episodes, max_goals = env_params.goal_rgb.shape[:2]
-        if not self.cfg.goal_match or num_episodes * max_goals > steps * batch:
-            return None
-        return goal_cache.pool_goal_embeddings(self.encode_loc(loc_variables), env_params.goal_rgb,
-                                               env_params.goal_depth)
-
     def act(self, variables, loc_variables, carry: RolloutCarry, key, greedy: bool = False, forgetting=None,
-            goal_table=None, sample_keys=None, goal_loc_table=None):
+            goal_table=None, sample_keys=None):
         """One agent decision for the batch: returns (action, log_prob, value, loc, output, agent_state).
 
         goal_table: optional (P, K, D) pool goal embeddings (`goal_table`) used instead of F_vis on
         the goal panoramas.  sample_keys: optional (B,) keys, one per env, to sample each env's
         action with its own key (so an env's actions do not depend on its batch position).
-        goal_loc_table: optional (P, K, D) pool goal F_loc embeddings (`goal_loc_table`) for
-        agent.goal_match; without it F_loc embeds the goal panoramas of this step."""
+        With agent.goal_match F_loc embeds the goal panoramas beside the current ones."""
         state = carry.env_state
         k_net, k_sample = jax.random.split(key)
         obs = self.observation(state)
-        loc = self.localise(loc_variables, obs.current)
         if self.cfg.goal_match:
-            obs = obs.replace(goal_loc=self.step_goal_loc(loc_variables, state, goal_loc_table))
+            loc, goal_loc = self.localise_with_goal(loc_variables, obs)
+            obs = obs.replace(goal_loc=goal_loc)
+        else:
+            loc = self.localise(loc_variables, obs.current)
         if goal_table is not None:
             obs = obs.with_goal_embedding(goal_table[state.episode.episode, state.episode.goal_index])
         out, agent_state = self.agent.step({"policy": variables, "loc": loc_variables}, carry.agent_state, obs,
@@ -184,29 +177,27 @@ class Actor:
         log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), action[:, None], axis=-1)[:, 0]
         return action, log_prob, out.value, loc, out, agent_state.replace(prev_action=action)
 
-    def step_goal_loc(self, loc_variables, state: NavState, goal_loc_table=None) -> jnp.ndarray:
-        """(B, D) F_loc embedding of each env's current goal, from the table when given."""
-        if goal_loc_table is None:
-            return self.localise(loc_variables, self.observation(state).goal)
-        return goal_loc_table[state.episode.episode, state.episode.goal_index]
+    def localise_with_goal(self, loc_variables, obs: ImageObservation):
+        """(loc (B, D), goal_loc (B, D)): F_loc of the current and the goal panoramas, in one batch."""
+        both = Panorama(rgb=jnp.concatenate([obs.current.rgb, obs.goal.rgb]),
+                        depth=jnp.concatenate([obs.current.depth, obs.goal.depth]))
+        loc = self.localise(loc_variables, both)
+        return loc[:obs.current.rgb.shape[0]], loc[obs.current.rgb.shape[0]:]
 
     def policy_segment(self, variables, loc_variables, env_params, carry: RolloutCarry, key, length: int):
         """`length` policy steps. Returns (carry, records (T, B), stats, last_value (B,))."""
         batch = carry.env_state.done.shape[0]
         table = self.goal_table(variables, env_params, length + 1, batch)
-        loc_table = self.goal_loc_table(loc_variables, env_params, length + 1, batch)
 
         def body(c, k):
-            action, log_prob, value, loc, _, agent_state = self.act(variables, loc_variables, c, k, goal_table=table,
-                                                                    goal_loc_table=loc_table)
+            action, log_prob, value, loc, _, agent_state = self.act(variables, loc_variables, c, k, goal_table=table)
             next_state = self.env_step(env_params, c.env_state, action)
             rec = self.record(c.env_state, loc, action, log_prob, value, next_state)
             return RolloutCarry(next_state, agent_state), (rec, EpisodeStats.of(next_state))
 
         keys = jax.random.split(key, length + 1)
         carry, (records, stats) = jax.lax.scan(body, carry, keys[:-1])
-        _, _, last_value, _, _, _ = self.act(variables, loc_variables, carry, keys[-1], goal_table=table,
-                                             goal_loc_table=loc_table)
+        _, _, last_value, _, _, _ = self.act(variables, loc_variables, carry, keys[-1], goal_table=table)
         return carry, records, sum_stats(stats), last_value
 
     def expert_segment(self, loc_variables, env_params, env_state: NavState, length: int):
@@ -277,10 +268,9 @@ class Actor:
         encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
         if not train_vis:
             encode = lambda rgb, depth, encode=encode: jax.lax.stop_gradient(encode(rgb, depth))
-        frames = self.over_segment(env_params, records, lambda obs: encode(obs.current.rgb, obs.current.depth),
-                                   remat=remat)
+        frames, goal_loc = self.over_segment(env_params, records, self.replay_frame(encode, loc_variables), remat=remat)
         obs = EmbeddedObservation(embedding=frames, goal_embedding=self.segment_goals(encode, env_params, records),
-                                  goal_loc=self.segment_goal_locs(loc_variables, env_params, records))
+                                  goal_loc=goal_loc)
         if replay_lib.replay_mode(self.cfg, train) == "parallel":
             return replay_lib.parallel_replay(self.cfg, variables, start, records, obs, key, train, remat)
         return replay_lib.scan_replay(self.cfg, variables, start, records, obs, key, train, remat)
@@ -290,14 +280,16 @@ class Actor:
         return goal_cache.segment_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth, records.episode,
                                                   records.goal_index, GOAL_SLOTS_PER_ENV * records.action.shape[1])
 
-    def segment_goal_locs(self, loc_variables, env_params, records: StepRecord):
-        """(T, B, D) F_loc embeddings of each step's goal for agent.goal_match (no gradient), else None."""
+    def replay_frame(self, encode, loc_variables):
+        """obs -> (F_vis of the current panoramas (B, D), with agent.goal_match F_loc of the goal
+        panoramas (B, D) without gradient, else None): what a replay needs of each rendered step."""
         if not self.cfg.goal_match:
-            return None
+            return lambda obs: (encode(obs.current.rgb, obs.current.depth), None)
         if loc_variables is None:
             raise ValueError("agent.goal_match=true: Actor.replay needs loc_variables (F_loc's variables) to embed "
                              "the segment's goals; pass loc_variables=state.loc_variables.")
-        return jax.lax.stop_gradient(self.segment_goals(self.encode_loc(loc_variables), env_params, records))
+        return lambda obs: (encode(obs.current.rgb, obs.current.depth),
+                            jax.lax.stop_gradient(self.localise(loc_variables, obs.goal)))
 
 
 def sum_stats(stats: EpisodeStats) -> EpisodeStats:

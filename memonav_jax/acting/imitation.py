@@ -99,13 +99,11 @@ def learner_segment(actor: Actor, variables, loc_variables, env_params: EnvParam
     if wrong_stop not in ("expert", "end"):
         raise ValueError(f"wrong_stop must be 'expert' or 'end', got {wrong_stop!r}")
     table = actor.goal_table(variables, env_params, length + 1, carry.env_state.done.shape[0])
-    loc_table = actor.goal_loc_table(loc_variables, env_params, length + 1, carry.env_state.done.shape[0])
     expert = jax.vmap(actor.env.expert_action, in_axes=(None, 0))
 
     def body(c, k):
         k_act, k_mix = jax.random.split(k)
-        action, _, value, loc, out, agent_state = actor.act(variables, loc_variables, c, k_act, goal_table=table,
-                                                            goal_loc_table=loc_table)
+        action, _, value, loc, out, agent_state = actor.act(variables, loc_variables, c, k_act, goal_table=table)
         label = expert(env_params, c.env_state)
         use_expert = jax.random.uniform(k_mix, action.shape) < beta
         executed, wrong = mixed_action(action, label, use_expert, wrong_stop)
@@ -118,8 +116,7 @@ def learner_segment(actor: Actor, variables, loc_variables, env_params: EnvParam
 
     keys = jax.random.split(key, length + 1)
     carry, (segment, stats) = jax.lax.scan(body, carry, keys[:-1])
-    _, _, last_value, _, _, _ = actor.act(variables, loc_variables, carry, keys[-1], goal_table=table,
-                                          goal_loc_table=loc_table)
+    _, _, last_value, _, _, _ = actor.act(variables, loc_variables, carry, keys[-1], goal_table=table)
     return actor.shard(carry), segment, sum_stats(stats), last_value
 
 

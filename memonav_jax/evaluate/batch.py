@@ -80,14 +80,12 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
         stop_distance=jnp.zeros(num, jnp.float32),
     )
     table = actor.goal_table(variables, env_params, env.config.max_steps, num)
-    loc_table = actor.goal_loc_table(loc_variables, env_params, env.config.max_steps, num)
 
     def body(state, t):
         c, rec = state
         net_key, sample_keys = step_keys(run_keys, k_net, t)
         action, _, _, _, out, agent_state = actor.act(variables, loc_variables, c, net_key, greedy=greedy,
-                                                      forgetting=forgetting, goal_table=table, sample_keys=sample_keys,
-                                                      goal_loc_table=loc_table)
+                                                      forgetting=forgetting, goal_table=table, sample_keys=sample_keys)
         nxt = jax.vmap(env.step, in_axes=(None, 0, 0, None))(env_params, c.env_state, action, False)
         running = ~rec.done
         first = nxt.done & running

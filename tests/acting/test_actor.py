@@ -88,20 +88,18 @@ def test_replay_reproduces_the_rollout(setup):
 
 @pytest.mark.slow  # a second network and rollout to compile: minutes on CPU
 def test_goal_match_replay_reproduces_the_rollout(setup):
-    """With agent.goal_match the rollout reads the goals' F_loc from the pool table, the replay
-    encodes each distinct goal of the segment: both give the per-step F_loc of the goal."""
+    """With agent.goal_match F_loc embeds the goal beside the current panorama, at each decision of
+    the rollout and over the replay's re-rendered steps: both give the per-step F_loc of the goal."""
     cfg, actor, params, variables, loc_variables = setup
     agent_cfg = dataclasses.replace(cfg.agent, goal_match=True)
     actor = Actor(actor.env, agent_cfg)
     hw = (cfg.env.panorama.height, cfg.env.panorama.width)
     variables = policy.init_params(agent_cfg, jax.random.PRNGKey(0), hw)
     num_envs, length = 3, 8
-    table = actor.goal_loc_table(loc_variables, params, length + 1, num_envs)
-    assert table is not None  # the rollout uses the table
-    p, k = params.goal_rgb.shape[:2]
-    direct = actor.localise(loc_variables, Panorama(rgb=params.goal_rgb.reshape(p * k, *hw, 3),
-                                                    depth=params.goal_depth.reshape(p * k, *hw, 1)))
-    np.testing.assert_allclose(table.reshape(p * k, -1), direct, rtol=1e-5, atol=1e-5)
+    obs = actor.observation(actor.initial_carry(params, jax.random.PRNGKey(4), num_envs).env_state)
+    loc, goal_loc = actor.localise_with_goal(loc_variables, obs)
+    np.testing.assert_allclose(loc, actor.localise(loc_variables, obs.current), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(goal_loc, actor.localise(loc_variables, obs.goal), rtol=1e-5, atol=1e-5)
     carry = actor.initial_carry(params, jax.random.PRNGKey(4), num_envs)
     segment = jax.jit(actor.policy_segment, static_argnums=(5,))
     _, records, _, _ = segment(variables, loc_variables, params, carry, jax.random.PRNGKey(5), length)
