@@ -2,11 +2,13 @@
 # F_vis pretrained on the goal's direction before BC (1000 steps of 256 random reachable poses,
 # its scores on the val houses logged with BC's first record as vis_pretrain/val_*), then frozen in
 # BC, DAgger and PPO (vis_lr_scale 0: trained at BC's rate the pretraining is erased), and the
-# bearing head as BC's auxiliary loss.  On the trivial room this recipe finds the goal (greedy SR
-# 0.97 held out, docs/RESULTS.md); at this scale it is not yet measured.
+# bearing head as BC's auxiliary loss.  BC runs at lr 5e-4: the reference's 1e-4 was set for 16
+# clips per batch (this batch has 256), and at quick sizes in houses a 3x rate is what makes STOP
+# depend on the distance to the goal (docs/RESULTS.md).  On the trivial room this recipe finds the
+# goal (greedy SR 0.97 held out); at paper scale, with lr 1e-4, it reached 1.5 % SR (docs/RESULTS.md).
 base: memonav.yaml
 vis_pretrain: {steps: 1000, batch: 256}
 agent: {bearing_head: true}
-bc: {bearing_coef: 3.0, vis_lr_scale: 0.0}
+bc: {bearing_coef: 3.0, vis_lr_scale: 0.0, lr: 5.0e-4}
 dagger: {vis_lr_scale: 0.0}
 ppo: {vis_lr_scale: 0.0}
