@@ -105,10 +105,6 @@ class Actor:
         """(B, D) F_loc embeddings of a batch of panoramas (frozen: no gradient)."""
         return self.agent.localise({"loc": loc_variables}, panorama)
 
-    def encode_loc(self, loc_variables):
-        """F_loc as a `goal_cache.Encode`: (rgb (N, H, W, 3), depth (N, H, W, 1)) -> (N, D)."""
-        return lambda rgb, depth: self.localise(loc_variables, Panorama(rgb=rgb, depth=depth.astype(jnp.float32)))
-
     def shard(self, tree):
         """Pins env-batched arrays to the mesh's `data` axis (identity without a mesh)."""
         return parallel.constrain_envs(tree, self.mesh)
