@@ -19,13 +19,21 @@ from memonav_jax.config import load_config
 REPO = Path(__file__).resolve().parents[1]
 
 # `--dist loadfile` hands each worker whole files in collection order (pyproject turns xdist's own
-# reorder by test count off): the longest files go first, so that none of them starts last and
-# leaves the other worker idle (measured per file on 2 CPU cores; the rest keep their order).
-LONGEST_FIRST = ("tests/integration/test_learning.py", "tests/train/test_train_job.py",
-                 "tests/acting/test_replay.py", "tests/integration/test_multidevice.py",
-                 "tests/tools/test_bench_parts.py", "tests/train/test_imitation.py",
-                 "tests/tools/test_bench_tools.py", "tests/integration/test_learning_report.py",
-                 "tests/acting/test_actor.py", "tests/integration/test_job_signals.py")
+# reorder by test count off), the next file to whichever worker is nearly done: the files go longest
+# first, so that none of the long ones starts last and the short ones even out the two workers at
+# the end (each file's seconds in a full run on 2 CPU cores; those under ~8 s keep their order, after).
+LONGEST_FIRST = ("tests/integration/test_learning.py", "tests/train/test_train_job.py",  # ~300 s, ~270 s
+                 "tests/train/test_imitation.py", "tests/integration/test_multidevice.py",  # 70-100 s each
+                 "tests/integration/test_job_signals.py", "tests/tools/test_bench_tools.py",
+                 "tests/tools/test_bench_parts.py", "tests/integration/test_learning_report.py",  # 50-70 s
+                 "tests/acting/test_replay.py", "tests/train/test_direction.py",
+                 "tests/tools/test_compare.py", "tests/env/test_navenv.py", "tests/acting/test_actor.py",  # ~40 s
+                 "tests/agent/test_policy.py", "tests/env/test_passable.py", "tests/integration/test_user_scenes.py",
+                 "tests/env/test_render.py", "tests/tools/test_bench_pieces.py", "tests/acting/test_rendering.py",
+                 "tests/env/test_motion.py", "tests/tools/test_tools_pictures.py", "tests/eval/test_export.py",
+                 "tests/agent/test_graph.py", "tests/eval/test_evaluate_cli.py",  # 15-30 s
+                 "tests/agent/test_agent.py", "tests/eval/test_trajectory.py", "tests/eval/test_batch.py",
+                 "tests/env/test_geodesic.py")
 
 
 TINY = [

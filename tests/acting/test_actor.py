@@ -26,10 +26,27 @@ def setup():
     params = world.episode_params(env, bank, "2goal", 6, seed=3)
     actor = Actor(env, cfg.agent)
     hw = (cfg.env.panorama.height, cfg.env.panorama.width)
-    variables = policy.init_params(cfg.agent, jax.random.PRNGKey(0), hw)
+    variables = init_params(cfg.agent, jax.random.PRNGKey(0), hw)
     rgb = jnp.zeros((1, *hw, 3), jnp.uint8)
-    loc_variables = actor.loc_net.init(jax.random.PRNGKey(1), rgb, jnp.zeros((1, *hw, 1)))
+    loc_variables = jax.jit(actor.loc_net.init)(jax.random.PRNGKey(1), rgb, jnp.zeros((1, *hw, 1)))
     return cfg, actor, params, variables, loc_variables
+
+
+# The tests' own computations are jitted: op by op, each of their hundreds of ops compiles anew.
+init_params = jax.jit(policy.init_params, static_argnums=(0, 2))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def initial_carry(actor, params, key, num_envs: int):
+    return actor.initial_carry(params, key, num_envs)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def replayed_log_prob_and_value(actor, variables, params, start, records, key, loc_variables=None):
+    """The log-probabilities of the recorded actions and the values of `actor.replay` (train=False)."""
+    out = actor.replay(variables, params, start, records, key, train=False, loc_variables=loc_variables)
+    log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), records.action[..., None], -1)[..., 0]
+    return log_prob, out.value
 
 
 def _encode(cfg, variables):
@@ -42,8 +59,8 @@ def test_pool_table_equals_direct_encoding(setup):
     encode = _encode(cfg, variables)
     table = goal_cache.pool_goal_embeddings(encode, params.goal_rgb, params.goal_depth, chunk=5)
     p, k = params.goal_rgb.shape[:2]
-    direct = encode(params.goal_rgb.reshape(p * k, *params.goal_rgb.shape[2:]),
-                    params.goal_depth.reshape(p * k, *params.goal_depth.shape[2:]))
+    direct = jax.jit(encode)(params.goal_rgb.reshape(p * k, *params.goal_rgb.shape[2:]),
+                             params.goal_depth.reshape(p * k, *params.goal_depth.shape[2:]))
     assert table.shape == (p, k, cfg.agent.embed_dim)
     np.testing.assert_allclose(table.reshape(p * k, -1), direct, rtol=1e-5, atol=1e-5)
 
@@ -64,9 +81,10 @@ def test_segment_embeddings_and_gradients_equal_per_step(setup, capacity):
         return goal_cache.segment_goal_embeddings(_encode(cfg, v), params.goal_rgb, params.goal_depth,
                                                   episode, goal_index, capacity)
 
-    np.testing.assert_allclose(cached(variables), per_step(variables), rtol=1e-5, atol=1e-5)
-    weights = jax.random.normal(jax.random.PRNGKey(2), per_step(variables).shape)
-    grad = lambda f: jax.grad(lambda p: jnp.sum(f({**variables, "params": p}) * weights))(variables["params"])
+    per_step_variables = jax.jit(per_step)(variables)
+    np.testing.assert_allclose(jax.jit(cached)(variables), per_step_variables, rtol=1e-5, atol=1e-5)
+    weights = jax.random.normal(jax.random.PRNGKey(2), per_step_variables.shape)
+    grad = lambda f: jax.jit(jax.grad(lambda p: jnp.sum(f({**variables, "params": p}) * weights)))(variables["params"])
     for a, b in zip(jax.tree_util.tree_leaves(grad(cached)), jax.tree_util.tree_leaves(grad(per_step))):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
@@ -75,15 +93,14 @@ def test_segment_embeddings_and_gradients_equal_per_step(setup, capacity):
 def test_replay_reproduces_the_rollout(setup):
     cfg, actor, params, variables, loc_variables = setup
     num_envs, length = 3, 12
-    carry = actor.initial_carry(params, jax.random.PRNGKey(4), num_envs)
+    carry = initial_carry(actor, params, jax.random.PRNGKey(4), num_envs)
     start = carry.agent_state
     segment = jax.jit(actor.policy_segment, static_argnums=(5,))
     _, records, _, _ = segment(variables, loc_variables, params, carry, jax.random.PRNGKey(5), length)
     assert actor.goal_table(variables, params, length + 1, num_envs) is not None  # the rollout used the table
-    out = actor.replay(variables, params, start, records, jax.random.PRNGKey(6), train=False)
-    log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), records.action[..., None], -1)[..., 0]
+    log_prob, value = replayed_log_prob_and_value(actor, variables, params, start, records, jax.random.PRNGKey(6))
     np.testing.assert_allclose(log_prob, records.log_prob, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(out.value, records.value, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(value, records.value, rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.slow  # a second network and rollout to compile: minutes on CPU
@@ -94,20 +111,21 @@ def test_goal_match_replay_reproduces_the_rollout(setup):
     agent_cfg = dataclasses.replace(cfg.agent, goal_match=True)
     actor = Actor(actor.env, agent_cfg)
     hw = (cfg.env.panorama.height, cfg.env.panorama.width)
-    variables = policy.init_params(agent_cfg, jax.random.PRNGKey(0), hw)
+    variables = init_params(agent_cfg, jax.random.PRNGKey(0), hw)
     num_envs, length = 3, 8
-    obs = actor.observation(actor.initial_carry(params, jax.random.PRNGKey(4), num_envs).env_state)
-    loc, goal_loc = actor.localise_with_goal(loc_variables, obs)
-    np.testing.assert_allclose(loc, actor.localise(loc_variables, obs.current), rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(goal_loc, actor.localise(loc_variables, obs.goal), rtol=1e-5, atol=1e-5)
-    carry = actor.initial_carry(params, jax.random.PRNGKey(4), num_envs)
+    carry = initial_carry(actor, params, jax.random.PRNGKey(4), num_envs)
+    obs = actor.observation(carry.env_state)
+    localised = jax.jit(lambda lv, o: (actor.localise_with_goal(lv, o), actor.localise(lv, o.current),
+                                       actor.localise(lv, o.goal)))
+    (loc, goal_loc), loc_alone, goal_loc_alone = localised(loc_variables, obs)
+    np.testing.assert_allclose(loc, loc_alone, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(goal_loc, goal_loc_alone, rtol=1e-5, atol=1e-5)
     segment = jax.jit(actor.policy_segment, static_argnums=(5,))
     _, records, _, _ = segment(variables, loc_variables, params, carry, jax.random.PRNGKey(5), length)
-    out = actor.replay(variables, params, carry.agent_state, records, jax.random.PRNGKey(6), train=False,
-                       loc_variables=loc_variables)
-    log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), records.action[..., None], -1)[..., 0]
+    log_prob, value = replayed_log_prob_and_value(actor, variables, params, carry.agent_state, records,
+                                                  jax.random.PRNGKey(6), loc_variables)
     np.testing.assert_allclose(log_prob, records.log_prob, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(out.value, records.value, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(value, records.value, rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match="loc_variables"):
         actor.replay(variables, params, carry.agent_state, records, jax.random.PRNGKey(6), train=False)
 

@@ -22,8 +22,8 @@ def setup():
     params = world.episode_params(env, world.scene_bank(cfg, "train"), cfg.pool.kind, 6, seed=3)
     actor = Actor(env, cfg.agent)
     hw = (cfg.env.panorama.height, cfg.env.panorama.width)
-    loc_variables = actor.loc_net.init(jax.random.PRNGKey(1), jnp.zeros((1, *hw, 3), jnp.uint8),
-                                       jnp.zeros((1, *hw, 1)))
+    loc_variables = jax.jit(actor.loc_net.init)(jax.random.PRNGKey(1), jnp.zeros((1, *hw, 3), jnp.uint8),
+                                                jnp.zeros((1, *hw, 1)))  # op by op, each op compiles anew
     env_state = jax.jit(actor.reset, static_argnums=2)(params, jax.random.PRNGKey(2), ENVS)
     return actor, params, loc_variables, env_state
 

@@ -600,8 +600,10 @@ def test_bearing_head_adds_only_its_own_parameters_and_leaves_the_policy_unchang
     plain, headed = variables_of(paper), variables_of(bearing)
     assert set(headed["params"]) - set(plain["params"]) == {"bearing_mlp"}
     state, obs = filled_state(paper, 3), random_obs(5)
-    run = lambda cfg, v: policy.MemoNavNet(cfg).apply(v, obs, state, jnp.zeros(B, bool), forgetting=True,
-                                                      rngs={"ltm": jax.random.PRNGKey(0)})[0]
+    apply = jax.jit(lambda cfg, v, o, s: policy.MemoNavNet(cfg).apply(v, o, s, jnp.zeros(B, bool), forgetting=True,
+                                                                      rngs={"ltm": jax.random.PRNGKey(0)})[0],
+                    static_argnums=0)  # op by op, each of the network's hundreds of ops compiles anew
+    run = lambda cfg, v: apply(cfg, v, obs, state)
     shared = {**headed, "params": {k: v for k, v in headed["params"].items() if k != "bearing_mlp"}}
     with_head, without = run(bearing, headed), run(paper, shared)
     np.testing.assert_allclose(with_head.logits, without.logits, rtol=1e-6, atol=1e-7)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -30,8 +32,15 @@ def batched(world):
     return reset, step
 
 
+@pytest.fixture(scope="module")
+def single(world):
+    """One env's reset_to and step, jitted (op by op, each of their hundreds of ops compiles anew)."""
+    env, _ = world
+    return jax.jit(env.reset_to), jax.jit(env.step, static_argnames=("auto_reset", "render"))
+
+
 @pytest.mark.slow
-def test_step_is_traced_once(world):
+def test_step_is_traced_once(world, batched):
     env, params = world
 
     @jax.jit
@@ -39,7 +48,7 @@ def test_step_is_traced_once(world):
     def step(p, s, a):
         return jax.vmap(env.step, in_axes=(None, 0, 0))(p, s, a)
 
-    state = jax.vmap(env.reset, in_axes=(None, 0))(params, jax.random.split(jax.random.PRNGKey(0), 4))
+    state = batched[0](params, jax.random.split(jax.random.PRNGKey(0), 4))
     for t in range(3):
         state = step(params, state, jnp.full((4,), 1 + t % 3, jnp.int32))
     chex.clear_trace_counter()
@@ -73,6 +82,7 @@ def test_observation_format(world, batched):
     assert bool(state.info["episode_start"].all())
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def stop_at(env, params, state, xy):
     """The env state moved to `xy` (teleport), then STOP."""
     moved = state.replace(episode=state.episode.replace(pose=state.episode.pose.at[:2].set(xy),
@@ -82,9 +92,9 @@ def stop_at(env, params, state, xy):
 
 
 @pytest.mark.slow
-def test_stop_at_each_goal_reaches_them_in_order(world):
+def test_stop_at_each_goal_reaches_them_in_order(world, single):
     env, params = world
-    state = env.reset_to(params, jnp.int32(0), jax.random.PRNGKey(0))
+    state = single[0](params, jnp.int32(0), jax.random.PRNGKey(0))
     goals = params.pool.goals[0]
     first = stop_at(env, params, state, goals[0, :2])
     assert bool(first.info["goal_changed"]) and not bool(first.done)
@@ -96,10 +106,11 @@ def test_stop_at_each_goal_reaches_them_in_order(world):
 
 
 @pytest.mark.slow
-def test_stop_far_from_the_goal_ends_the_episode_as_a_failure(world):
-    env, params = world
-    state = env.reset_to(params, jnp.int32(1), jax.random.PRNGKey(0))
-    out = env.step(params, state, jnp.int32(navenv.STOP), auto_reset=False)
+def test_stop_far_from_the_goal_ends_the_episode_as_a_failure(world, single):
+    _, params = world
+    reset_to, step = single
+    state = reset_to(params, jnp.int32(1), jax.random.PRNGKey(0))
+    out = step(params, state, jnp.int32(navenv.STOP), auto_reset=False)
     assert bool(out.done) and float(out.info["episode/success"]) == 0.0
     assert float(out.info["episode/progress"]) == 0.0
 
@@ -108,14 +119,15 @@ def test_stop_far_from_the_goal_ends_the_episode_as_a_failure(world):
 def test_step_limit_ends_the_episode(world):
     env, params = world
     short = navenv.NavEnv(navenv.EnvConfig(panorama=PANO, max_steps=3), 64)
-    state = short.reset_to(params, jnp.int32(2), jax.random.PRNGKey(0))
+    step = jax.jit(short.step, static_argnames="auto_reset")  # one compile for the three steps
+    state = jax.jit(short.reset_to)(params, jnp.int32(2), jax.random.PRNGKey(0))
     for _ in range(3):
-        state = short.step(params, state, jnp.int32(navenv.LEFT), auto_reset=False)
+        state = step(params, state, jnp.int32(navenv.LEFT), auto_reset=False)
     assert bool(state.done) and int(state.info["episode/steps"]) == 3
 
 
 @pytest.mark.slow
-def test_random_policy_100k_steps_stay_valid(world):
+def test_random_policy_100k_steps_stay_valid(world, batched):
     """≥ 100,000 random env-steps with auto-reset: no NaN, no penetration, finite distances."""
     env, params = world
     num_envs, chunk, chunks = 50, 250, 8
@@ -130,7 +142,7 @@ def test_random_policy_100k_steps_stay_valid(world):
         return (state, (jnp.minimum(worst[0], pen.min()), worst[1] & finite)), None
 
     run = jax.jit(lambda c, k: jax.lax.scan(body, c, jax.random.split(k, chunk))[0])
-    state = jax.vmap(env.reset, in_axes=(None, 0))(params, jax.random.split(jax.random.PRNGKey(1), num_envs))
+    state = batched[0](params, jax.random.split(jax.random.PRNGKey(1), num_envs))
     carry = (state, (jnp.float32(1.0), jnp.bool_(True)))
     for i in range(chunks):
         carry = run(carry, jax.random.PRNGKey(100 + i))
@@ -147,13 +159,13 @@ def with_blocked_field(params, episode, goal_index):
     return params.replace(pool=params.pool.replace(fields=fields))
 
 
-def test_a_move_into_a_blocked_pocket_keeps_the_distance_and_pays_no_progress(world):
+def test_a_move_into_a_blocked_pocket_keeps_the_distance_and_pays_no_progress(world, single):
     env, params = world
-    state = env.reset_to(params, jnp.int32(3), jax.random.PRNGKey(0))
+    reset_to, step = single
+    state = reset_to(params, jnp.int32(3), jax.random.PRNGKey(0))
     before = float(state.episode.distance)
     assert np.isfinite(before)
-    out = env.step(with_blocked_field(params, 3, 0), state, jnp.int32(navenv.FORWARD), auto_reset=False,
-                   render=False)
+    out = step(with_blocked_field(params, 3, 0), state, jnp.int32(navenv.FORWARD), auto_reset=False, render=False)
     assert float(out.episode.distance) == pytest.approx(before)
     assert float(out.reward) == pytest.approx(env.config.slack_reward)
     assert int(out.episode.stuck) == 1

@@ -31,7 +31,8 @@ def setup():
     run = lambda bias: batch.evaluate_pool(actor, with_stop_bias(variables, bias), loc, params,
                                            jax.random.PRNGKey(2), chunk=4, greedy=True)
     ids = jnp.arange(EPISODES)
-    start = jax.vmap(env.reset_to, in_axes=(None, 0, 0))(params, ids, jax.random.split(jax.random.PRNGKey(0), EPISODES))
+    reset_to = jax.jit(jax.vmap(env.reset_to, in_axes=(None, 0, 0)))  # op by op, each of its ops compiles anew
+    start = reset_to(params, ids, jax.random.split(jax.random.PRNGKey(0), EPISODES))
     return dict(cfg=cfg, params=params, stopping=run(30.0), walking=run(-30.0),
                 start_distance=np.asarray(start.episode.distance, np.float64))
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 
 import jax
@@ -41,6 +42,20 @@ def trained(tmp_path_factory):
     return export_untrained(tmp_path_factory)
 
 
+@functools.partial(jax.jit, static_argnames=("actor", "roll_goal"))
+def live_step(actor, variables, loc, state, obs, start, changed, roll_goal=False):
+    """The live model's step on the observation dict `obs`: F_loc of the current panorama (with
+    agent.goal_match, of the goal's too: obs.goal_loc, rolled over the batch when `roll_goal`),
+    then `policy.agent_step`.  Jitted: op by op, it compiles each of its hundreds of ops anew for
+    every batch size."""
+    live = ImageObservation.from_dict(obs)
+    if actor.cfg.goal_match:
+        goal_loc = actor.localise(loc, live.goal)
+        live = live.replace(goal_loc=jnp.roll(goal_loc, 1, axis=0) if roll_goal else goal_loc)
+    return policy.agent_step(variables, state, live, actor.localise(loc, live.current), start, changed, actor.cfg,
+                             jax.random.PRNGKey(0))
+
+
 def observations(cfg, batch, seed):
     rng = np.random.default_rng(seed)
     h, w = cfg.env.panorama.height, cfg.env.panorama.width
@@ -60,9 +75,7 @@ def test_exported_step_equals_the_live_model(trained, batch):
         obs = observations(cfg, batch, t)
         start = jnp.full((batch,), t == 0)
         changed = jnp.zeros((batch,), bool)
-        live = ImageObservation.from_dict(obs)
-        out_live, state_live = policy.agent_step(variables, state_live, live, actor.localise(loc, live.current), start,
-                                                 changed, cfg.agent, jax.random.PRNGKey(0))
+        out_live, state_live = live_step(actor, variables, loc, state_live, obs, start, changed)
         logits, value, state_exp = loaded.step(obs, state_exp, start, changed)
         np.testing.assert_allclose(logits, out_live.logits, atol=1e-5, rtol=1e-5)
         np.testing.assert_allclose(value, out_live.value, atol=1e-5, rtol=1e-5)
@@ -92,17 +105,12 @@ def test_exported_goal_match_step_embeds_the_goal_itself_and_equals_the_live_mod
     for t in range(3):
         obs = observations(cfg, batch, 10 + t)
         start, changed = jnp.full((batch,), t == 0), jnp.full((batch,), t == 2)
-        live = ImageObservation.from_dict(obs)
-        live_obs = live.replace(goal_loc=actor.localise(loc, live.goal))
-        out_live, next_live = policy.agent_step(variables, state_live, live_obs, actor.localise(loc, live.current),
-                                                start, changed, cfg.agent, jax.random.PRNGKey(0))
+        out_live, next_live = live_step(actor, variables, loc, state_live, obs, start, changed)
         logits, value, state_exp = loaded.step(obs, state_exp, start, changed)
         np.testing.assert_allclose(logits, out_live.logits, atol=1e-7, rtol=1e-4)  # untrained logits are ~1e-3
         np.testing.assert_allclose(value, out_live.value, atol=1e-7, rtol=1e-4)
-        if t == 1:  # the goal match is live: another goal embedding changes the outputs
-            other_goal = live_obs.replace(goal_loc=jnp.roll(live_obs.goal_loc, 1, axis=0))
-            out_other, _ = policy.agent_step(variables, state_live, other_goal, actor.localise(loc, live.current),
-                                             start, changed, cfg.agent, jax.random.PRNGKey(0))
+        if t == 1:  # the goal match is live: another goal embedding (the batch's next) changes the outputs
+            out_other, _ = live_step(actor, variables, loc, state_live, obs, start, changed, roll_goal=True)
             assert not np.allclose(out_other.logits, out_live.logits, atol=1e-7, rtol=1e-4)
         action = jnp.argmax(out_live.logits, -1).astype(jnp.int32)
         state_live = next_live.replace(prev_action=action)

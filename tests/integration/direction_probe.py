@@ -79,8 +79,9 @@ def run(cfg, steps: int, batch: int, every: int, lr: float = 3e-3, log=print, se
     room = float(cfg.scenes.room_size)
     net = DirectionProbe(cfg.agent.vis_base_width, cfg.agent.embed_dim, tuple(cfg.agent.vis_blocks))
     apply = lambda v, obs: net.apply(v, obs["rgb"], obs["depth"], obs["goal_rgb"], obs["goal_depth"])
-    obs, _ = sample_views(env, train, room, jax.random.PRNGKey(0), 2)
-    variables = net.init(jax.random.PRNGKey(seed), obs["rgb"], obs["depth"], obs["goal_rgb"], obs["goal_depth"])
+    # jitted, the views and the init: op by op they compile each of their hundreds of ops anew
+    obs = jax.jit(lambda k: sample_views(env, train, room, k, 2)[0])(jax.random.PRNGKey(0))
+    variables = jax.jit(net.init)(jax.random.PRNGKey(seed), obs["rgb"], obs["depth"], obs["goal_rgb"], obs["goal_depth"])
     optimizer = optax.adam(lr)
     opt_state = optimizer.init(variables["params"])
 

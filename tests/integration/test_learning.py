@@ -89,7 +89,8 @@ def pretrained_loc(cfg, actor, bank, loc, steps: int):
 def train_bc(cfg, actor, params, state, updates: int = BC_UPDATES, log=None, window: int = 100):
     """`updates` BC updates on expert clips of `params`' pool -> (state, metrics averaged over the
     last `window` updates)."""
-    streams = bc.initial_streams(actor, cfg.bc, params, jax.random.PRNGKey(3))
+    # jitted: the same streams (bitwise) as op by op, which compiles each of their hundreds of ops anew
+    streams = jax.jit(lambda p, k: bc.initial_streams(actor, cfg.bc, p, k))(params, jax.random.PRNGKey(3))
     bc_step = jax.jit(lambda s, c: bc.bc_update(actor, cfg.bc, params, s, c))
     total = None
     for i in range(updates):
@@ -105,7 +106,7 @@ def train_dagger(cfg, actor, params, state, updates: int = DAGGER_UPDATES, log=N
     """`updates` DAgger updates from the BC policy (fresh optimizer) -> (state, last metrics)."""
     state = new_train_state(state.variables, state.loc_variables, dagger.dagger_optimizer(cfg.dagger),
                             jax.random.PRNGKey(4))
-    carry = actor.initial_carry(params, jax.random.PRNGKey(5), cfg.dagger.num_envs)
+    carry = initial_carry(actor, params, jax.random.PRNGKey(5), cfg.dagger.num_envs)
     dagger_step = jax.jit(lambda s, c: dagger.dagger_update(actor, cfg.dagger, params, s, c))
     for i in range(updates):
         state, carry, metrics = dagger_step(state, carry)
@@ -113,6 +114,13 @@ def train_dagger(cfg, actor, params, state, updates: int = DAGGER_UPDATES, log=N
             log(f"dagger {i}: accuracy {float(metrics['dagger/accuracy']):.3f}, "
                 f"wrong STOPs {float(metrics['dagger/wrong_stops']):.0f}")
     return state, metrics
+
+
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def initial_carry(actor, params, key, num_envs: int):
+    """`actor.initial_carry`, jitted: the same arrays (bitwise) as op by op, which compiles each of
+    the reset's and first render's hundreds of ops anew."""
+    return actor.initial_carry(params, key, num_envs)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -125,7 +133,7 @@ def _learner_rollout(actor, variables, loc_variables, params, carry):
 
 def stop_probability_by_distance(actor, state, params) -> dict:
     """stop/... diagnostics of the policy's own rollouts (no expert action executed)."""
-    carry = actor.initial_carry(params, jax.random.PRNGKey(6), params.num_episodes)
+    carry = initial_carry(actor, params, jax.random.PRNGKey(6), params.num_episodes)
     _, segment, _, _ = _learner_rollout(actor, state.variables, state.loc_variables, params, carry)
     distance = imitation.segment_distance(actor, params, segment.records)
     return metrics.stop_diagnostics(segment.stop_prob, segment.learner_action == STOP, distance,
