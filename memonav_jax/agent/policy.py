@@ -178,8 +178,8 @@ class MLP(nn.Module):
     def _first_layer_with_extras(self, x, shared, scalars, width):
         rows, num_scalars = x.shape[-1], 0 if scalars is None else scalars.shape[-1]
         shared_rows = 0 if shared is None else shared.shape[-1]
-        kernel, bias = Projection(rows + num_scalars + shared_rows, width, nn.initializers.lecun_normal(),
-                                  name="dense0")()
+        init = scalar_rows_at_unit_scale(nn.initializers.lecun_normal(), rows, num_scalars)
+        kernel, bias = Projection(rows + num_scalars + shared_rows, width, init, name="dense0")()
         kernel, bias = kernel.astype(self.dtype), bias.astype(self.dtype)
         out = x.astype(self.dtype) @ kernel[:rows] + bias
         for j in range(num_scalars):
@@ -187,6 +187,29 @@ class MLP(nn.Module):
         if shared is not None:
             out = out + (shared.astype(self.dtype) @ kernel[rows + num_scalars:])[:, None]
         return out
+
+
+def scalar_rows_at_unit_scale(base_init, start: int, count: int):
+    """A kernel initialiser: ``base_init`` everywhere but rows [start, start + count), which are
+    drawn as the kernel of a Dense layer of their own over the ``count`` scalar columns
+    (LeCun normal, std 1/√count).
+
+    A scalar input sharing the fan-in of D ≈ 1500 feature columns would start with weights of
+    std 1/√D ≈ 0.026, and Adam moves a weight by about the learning rate per update, so at 1e-4
+    it would need thousands of updates before it could sway the layer.  At unit scale its effect
+    equals that of the feature columns together from the first update.  Returns init(key, shape,
+    dtype) -> (in_features, features).
+    """
+
+    if count == 0:
+        return base_init
+
+    def init(key, shape, dtype=jnp.float32):
+        k_base, k_rows = jax.random.split(key)
+        rows = nn.initializers.lecun_normal()(k_rows, (count, shape[1]), dtype)
+        return base_init(k_base, shape, dtype).at[start:start + count].set(rows)
+
+    return init
 
 
 class MemoNavNet(nn.Module):

@@ -295,9 +295,27 @@ def test_mlp_with_scalar_columns_equals_the_concatenated_call():
     for given in ({"scalars": scalars}, {"scalars": scalars, "shared": shared}):
         parts = [x, scalars] + ([jnp.broadcast_to(shared[:, None], (3, 5, 4))] if "shared" in given else [])
         full = jnp.concatenate(parts, -1)
-        params = mlp.init(jax.random.PRNGKey(0), full)
-        chex.assert_trees_all_equal(params, mlp.init(jax.random.PRNGKey(0), x, **given))
+        params = mlp.init(jax.random.PRNGKey(0), x, **given)
+        chex.assert_trees_all_equal_shapes(params, mlp.init(jax.random.PRNGKey(0), full))
         np.testing.assert_allclose(mlp.apply(params, x, **given), mlp.apply(params, full), rtol=1e-5, atol=1e-5)
+
+
+def test_scalar_columns_start_at_unit_scale_and_the_rest_as_before():
+    """A goal_match cosine is one column beside D feature columns: its kernel rows start as those of
+    a Dense layer of its own (std 1/√S), so it sways the layer from the first update; the feature
+    rows, and every kernel of an MLP without scalars, keep LeCun's std 1/√fan_in."""
+    rows, num_scalars, shared_rows, width = 1536, 1, 512, 1024
+    x = jnp.zeros((2, 3, rows))
+    params = policy.MLP((width,)).init(jax.random.PRNGKey(0), x, shared=jnp.zeros((2, shared_rows)),
+                                       scalars=jnp.zeros((2, 3, num_scalars)))
+    kernel = np.asarray(params["params"]["dense0"]["kernel"])
+    fan_in = rows + num_scalars + shared_rows
+    np.testing.assert_allclose(kernel[:rows].std(), 1 / np.sqrt(fan_in), rtol=0.05)
+    np.testing.assert_allclose(kernel[rows + num_scalars:].std(), 1 / np.sqrt(fan_in), rtol=0.05)
+    np.testing.assert_allclose(kernel[rows:rows + num_scalars].std(), 1 / np.sqrt(num_scalars), rtol=0.1)
+    without = policy.MLP((width,)).init(jax.random.PRNGKey(0), x, shared=jnp.zeros((2, shared_rows)))
+    concatenated = policy.MLP((width,)).init(jax.random.PRNGKey(0), jnp.zeros((2, 3, rows + shared_rows)))
+    chex.assert_trees_all_equal(without, concatenated)  # the paper model's initialisation is untouched
 
 
 def test_network_equals_the_pipeline_assembled_by_hand():
