@@ -32,6 +32,12 @@ def _non_negative(section: str, obj, *names: str) -> None:
             raise ValueError(f"{section}.{name} must be >= 0, got {getattr(obj, name)}")
 
 
+def _check_dropout_rate(section: str, rate: float) -> None:
+    if not 0 <= rate < 1:
+        raise ValueError(f"{section}.prev_action_dropout must be a probability in [0, 1), got {rate} "
+                         f"(1 would hide every previous action: drop the input instead)")
+
+
 @dataclasses.dataclass(frozen=True)
 class ScenesConfig:
     """Where scenes come from. `procedural`: generated houses by split; `room`: one walled room
@@ -129,6 +135,9 @@ class BCConfig:
     bearing_coef: weight of the bearing auxiliary loss (needs agent.bearing_head; 0 = off).
     vis_lr_scale: F_vis's learning rate as a share of lr (0 freezes F_vis, keeping what
     vis_pretrain taught it; at the full rate BC's first updates erase it: docs/RESULTS.md).
+    prev_action_dropout: share of the steps at which the policy is fed NO_ACTION instead of the
+    previous action (as at an episode start), so it cannot learn to copy the expert's last action
+    (0 = the reference's teacher forcing).
     """
 
     updates: int = 2000
@@ -143,10 +152,12 @@ class BCConfig:
     goal_yaw_augment: bool = True
     bearing_coef: float = 0.0
     vis_lr_scale: float = 1.0
+    prev_action_dropout: float = 0.0
 
     def __post_init__(self):
         _positive("bc", self, "stop_weight", "updates", "num_envs", "clip_len", "lr", "max_grad_norm")
         _non_negative("bc", self, "bearing_coef", "vis_lr_scale")
+        _check_dropout_rate("bc", self.prev_action_dropout)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,7 +170,7 @@ class DAggerConfig:
     value_coef, gamma, gae_lambda: the critic is fitted to these rollouts' GAE returns.
     stop_weight, stop_calibrated: as in `BCConfig`.
     goal_yaw_augment: each pool round's goal panoramas rolled by a random column shift per goal.
-    bearing_coef, vis_lr_scale: as in `BCConfig`.
+    bearing_coef, vis_lr_scale, prev_action_dropout: as in `BCConfig`.
     """
 
     updates: int = 500
@@ -182,11 +193,13 @@ class DAggerConfig:
     remat: bool = True
     bearing_coef: float = 0.0
     vis_lr_scale: float = 1.0
+    prev_action_dropout: float = 0.0
 
     def __post_init__(self):
         configlib.check_choices(self, "dagger")
         _positive("dagger", self, "updates", "num_envs", "rollout_len", "lr", "max_grad_norm", "stop_weight")
         _non_negative("dagger", self, "bearing_coef", "vis_lr_scale")
+        _check_dropout_rate("dagger", self.prev_action_dropout)
         for name in ("beta_start", "beta_end"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"dagger.{name} must be a probability in [0, 1], got {getattr(self, name)}")

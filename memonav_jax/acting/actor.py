@@ -248,7 +248,7 @@ class Actor:
         return {**batch_stats, "visual_encoder": encoder_stats}
 
     def replay(self, variables, env_params, start: policy.AgentState, records: StepRecord, key,
-               train: bool = True, remat: bool = True, loc_variables=None, train_vis: bool = True):
+               train: bool = True, remat: bool = True, loc_variables=None, train_vis: bool = True, drop_prev=None):
         """Recomputes the agent's outputs along a stored segment (T, B) from its start state.
 
         F_vis runs outside the recurrence: over the observations re-rendered from the stored poses
@@ -259,7 +259,8 @@ class Actor:
         all steps at once (`replay.parallel_replay`); else one `lax.scan` of the agent step.
         loc_variables: F_loc's variables, needed with agent.goal_match (the goals' F_loc embeddings).
         train_vis: False stops the gradient at F_vis's embeddings (a frozen F_vis: no backward pass
-        through it is compiled).
+        through it is compiled).  drop_prev: None or (T, B) bool, steps whose previous action the
+        policy does not see (`replay.hide_previous_actions`).
         """
         encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
         if not train_vis:
@@ -268,8 +269,8 @@ class Actor:
         obs = EmbeddedObservation(embedding=frames, goal_embedding=self.segment_goals(encode, env_params, records),
                                   goal_loc=goal_loc)
         if replay_lib.replay_mode(self.cfg, train) == "parallel":
-            return replay_lib.parallel_replay(self.cfg, variables, start, records, obs, key, train, remat)
-        return replay_lib.scan_replay(self.cfg, variables, start, records, obs, key, train, remat)
+            return replay_lib.parallel_replay(self.cfg, variables, start, records, obs, key, train, remat, drop_prev)
+        return replay_lib.scan_replay(self.cfg, variables, start, records, obs, key, train, remat, drop_prev)
 
     def segment_goals(self, encode, env_params, records: StepRecord) -> jnp.ndarray:
         """(T, B, D) `encode` of each step's goal panorama, once per distinct goal of the segment."""

@@ -152,3 +152,11 @@ def augment_goal_yaw(env_params: EnvParams, key) -> EnvParams:
 def class_weights(labels, stop_weight: float):
     """(T, B) float32 loss weights of labels (T, B): `stop_weight` on STOP labels, 1 elsewhere."""
     return jnp.where(labels == STOP, jnp.float32(stop_weight), jnp.float32(1.0))
+
+
+def previous_action_dropout(key, shape, rate: float):
+    """(T, B) bool, True where a step's previous action is hidden from the policy (probability
+    ``rate``, independently per step); None when rate is 0, so the replay is unchanged."""
+    if rate == 0:
+        return None
+    return jax.random.bernoulli(key, rate, shape)

@@ -42,14 +42,15 @@ def replay_mode(cfg: AgentConfig, train: bool) -> ReplayMode:
 
 
 def parallel_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState, records, obs: EmbeddedObservation,
-                    key, train: bool = True, remat: bool = True) -> policy.PolicyOutput:
+                    key, train: bool = True, remat: bool = True, drop_prev=None) -> policy.PolicyOutput:
     """The agent's outputs (T, B, ...) along a stored segment, the map branch batched over time.
 
     start: AgentState (B, ...) before the segment; records: StepRecord (T, B) (loc, episode_start,
     goal_changed, action are read); obs: EmbeddedObservation (T, B, D) of each step, the F_vis
     embeddings of the current and goal panoramas and, required with cfg.goal_match (else unused),
     goal_loc the F_loc embeddings of each step's goal; key: split into one key per step as the
-    step-by-step replay does.
+    step-by-step replay does; drop_prev: None or (T, B) bool, steps whose previous action is hidden
+    from the policy (fed as NO_ACTION, as at an episode start: `hide_previous_actions`).
     """
     if replay_mode(cfg, train) != "parallel":
         raise ValueError(f"the parallel replay is not exact for this config (ltm={cfg.ltm!r}, forgetting "
@@ -62,20 +63,23 @@ def parallel_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState,
     else:
         mapped = frame_branch(cfg, variables, start, records, frames, goals, keys, train, remat)
     prev_action = jnp.concatenate([start.prev_action[None], records.action[:-1]], axis=0)
+    prev_action = hide_previous_actions(prev_action, drop_prev)
     x = lstm_over_time(cfg, variables, start, mapped.x, prev_action, records.episode_start)
     return jax.vmap(lambda h, m: MemoNavNet(cfg).apply(variables, h, m, method=MemoNavNet.heads))(x, mapped)
 
 
 def scan_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState, records, obs: EmbeddedObservation,
-                key, train: bool = True, remat: bool = True) -> policy.PolicyOutput:
+                key, train: bool = True, remat: bool = True, drop_prev=None) -> policy.PolicyOutput:
     """The step-by-step replay: `policy.agent_step` in a `lax.scan` over the segment (T, B).
 
     Arguments as `parallel_replay`; valid for every config (forgetting, recurrent LTM included).
     """
     _check_goal_locs(cfg, obs.goal_loc, records.loc.shape)
+    drop_prev = jnp.zeros(records.action.shape, bool) if drop_prev is None else drop_prev
 
     def body(state, xs):
-        rec, step_obs, k = xs
+        rec, step_obs, k, hidden = xs
+        state = state.replace(prev_action=hide_previous_actions(state.prev_action, hidden))
         out, state = policy.agent_step(variables, state, step_obs, rec.loc, rec.episode_start, rec.goal_changed,
                                        cfg, k, train=train)
         return state.replace(prev_action=rec.action), out
@@ -83,7 +87,19 @@ def scan_replay(cfg: AgentConfig, variables: dict, start: policy.AgentState, rec
     if remat:
         body = jax.checkpoint(body)
     keys = jax.random.split(key, records.action.shape[0])
-    return jax.lax.scan(body, start, (records, obs, keys))[1]
+    return jax.lax.scan(body, start, (records, obs, keys, drop_prev))[1]
+
+
+def hide_previous_actions(prev_action: jnp.ndarray, hidden) -> jnp.ndarray:
+    """prev_action (...) int32 with NO_ACTION where ``hidden`` (same shape, bool; None: none hidden).
+
+    The previous-action dropout of imitation (`BCConfig.prev_action_dropout`): a policy that sees
+    the expert's previous action learns to repeat it (the expert's previous action alone predicts
+    its next one well), and then, acting on its own, keeps repeating its own mistakes.
+    """
+    if hidden is None:
+        return prev_action
+    return jnp.where(hidden, policy.NO_ACTION, prev_action).astype(prev_action.dtype)
 
 
 def _check_goal_locs(cfg: AgentConfig, goal_loc, loc_shape) -> None:

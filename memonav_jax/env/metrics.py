@@ -384,6 +384,29 @@ def per_action_accuracy(logits, labels, valid) -> dict:
             for a, name in enumerate(ACTION_NAMES)}
 
 
+def change_accuracy(logits, labels, fed_actions, episode_start) -> dict:
+    """Accuracy where the label differs from the previous action the policy was fed: the steps
+    that a copy of the previous action gets wrong (a copycat's blind spot).
+
+    logits (T, B, 4); labels (T, B) int; fed_actions (T, B) int, the action executed at each step
+    (fed to the policy at the next one); episode_start (T, B) bool.  Steps 1..T−1 that do not start
+    an episode count.  -> {"acc/change": accuracy on them (0 when none), "change_share": their share
+    of the counted steps}.
+    """
+    if np.shape(labels) != np.shape(fed_actions) or np.shape(labels) != np.shape(episode_start) \
+            or np.shape(logits)[:-1] != np.shape(labels):
+        raise ValueError(f"change_accuracy needs logits (T, B, A), labels, fed_actions and episode_start (T, B); "
+                         f"got {np.shape(logits)}, {np.shape(labels)}, {np.shape(fed_actions)}, "
+                         f"{np.shape(episode_start)}")
+    xp = _xp(logits, labels, fed_actions)
+    labels, fed = xp.asarray(labels)[1:], xp.asarray(fed_actions)[:-1]
+    counted = ~xp.asarray(episode_start, bool)[1:]
+    changed = counted & (labels != fed)
+    correct = (xp.argmax(xp.asarray(logits)[1:], axis=-1) == labels) & changed
+    return {"acc/change": _ratio(xp.sum(correct), xp.sum(changed)),
+            "change_share": _ratio(xp.sum(changed), xp.sum(counted))}
+
+
 def records_from_batch(batch: EpisodeBatch, dataset: str = "") -> list[EpisodeRecord]:
     """Host records (validated) from an `EpisodeBatch` of E episodes."""
     host = jax.tree.map(np.asarray, batch)

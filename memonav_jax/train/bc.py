@@ -45,6 +45,7 @@ def imitation_parts(out, labels, records, stop_weight: float, stop_calibrated: b
     parts["accuracy"] = (jnp.argmax(out.logits, -1) == labels).mean()
     parts["stop_share"] = (labels == STOP).mean()
     parts.update(env_metrics.per_action_accuracy(out.logits, labels, ones > 0))
+    parts.update(env_metrics.change_accuracy(out.logits, labels, records.action, records.episode_start))
     return parts
 
 
@@ -60,10 +61,13 @@ def stop_parts(actor: Actor, env_params: EnvParams, records, logits, stopped) ->
 def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig, env_params: EnvParams, start, records, key,
             train: bool = True):
     """The BC objective of a clip (T, B): weighted CE + aux_coef · (have-been + distance)
-    + bearing_coef · bearing."""
+    + bearing_coef · bearing.  With cfg.prev_action_dropout (and train) the policy does not see
+    the previous action at a random share of the steps."""
     variables = {"params": params, "batch_stats": state.batch_stats}
+    hidden = imitation.previous_action_dropout(jax.random.fold_in(key, 1), records.action.shape,
+                                               cfg.prev_action_dropout if train else 0.0)
     out = actor.replay(variables, env_params, start, records, key, train=train, loc_variables=state.loc_variables,
-                       train_vis=cfg.vis_lr_scale > 0)
+                       train_vis=cfg.vis_lr_scale > 0, drop_prev=hidden)
     parts = imitation_parts(out, records.action, records, cfg.stop_weight, cfg.stop_calibrated)
     parts.update(stop_parts(actor, env_params, records, out.logits, jnp.argmax(out.logits, -1) == STOP))
     total = parts["action_ce"] + cfg.aux_coef * (parts["have_been"] + parts["distance"])

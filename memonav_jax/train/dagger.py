@@ -39,8 +39,10 @@ def dagger_loss(params, state: TrainState, actor: Actor, cfg: DAggerConfig, env_
                 segment: imitation.LabelledSegment, returns, key):
     """Weighted CE against the expert labels + aux + value_coef · ½ (V − return)² over (T, B)."""
     variables = {"params": params, "batch_stats": state.batch_stats}
+    hidden = imitation.previous_action_dropout(jax.random.fold_in(key, 1), segment.records.action.shape,
+                                               cfg.prev_action_dropout)
     out = actor.replay(variables, env_params, start, segment.records, key, train=True, remat=cfg.remat,
-                       loc_variables=state.loc_variables, train_vis=cfg.vis_lr_scale > 0)
+                       loc_variables=state.loc_variables, train_vis=cfg.vis_lr_scale > 0, drop_prev=hidden)
     parts = bc.imitation_parts(out, segment.expert_action, segment.records, cfg.stop_weight, cfg.stop_calibrated)
     parts.update(bc.stop_parts(actor, env_params, segment.records, out.logits, segment.learner_action == STOP))
     parts["value"] = 0.5 * jnp.square(out.value - returns).mean()

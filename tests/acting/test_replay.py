@@ -217,3 +217,34 @@ def test_a_chunked_map_branch_is_traced_once_and_equals_one_chunk(monkeypatch):
     assert len(traced) == 1
     for field in ("logits", "value", "goal_attention"):
         np.testing.assert_allclose(getattr(chunked, field), getattr(whole, field), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_hidden_previous_actions_are_the_same_in_both_replays_and_only_from_their_step_on():
+    """bc/dagger.prev_action_dropout: a hidden step is fed NO_ACTION in both replays alike; the steps
+    before the first hidden one are untouched, the hidden one changes."""
+    cfg = PARALLEL_CONFIGS["memonav"]
+    key = jax.random.PRNGKey(7)
+    variables = jax.jit(policy.init_params, static_argnums=(0, 2))(cfg, jax.random.PRNGKey(0), (8, 32))
+    start = _mid_episode_start(cfg, variables, key)
+    records = _records(jax.random.fold_in(key, 3), STEPS, cfg.embed_dim, first_is_start=False)
+    records = records.replace(episode_start=records.episode_start.at[:12].set(False))
+    obs = _embeddings(jax.random.fold_in(key, 4), STEPS, cfg.embed_dim)
+    first_hidden = 10
+    hidden = (jax.random.uniform(jax.random.fold_in(key, 5), (STEPS, ENVS)) < 0.3).at[:first_hidden].set(False)
+    hidden = hidden.at[first_hidden].set(True)
+    records = records.replace(action=records.action.at[first_hidden - 1].set(1))  # FORWARD, not NO_ACTION
+    run = jax.jit(lambda fn, drop: fn(cfg, variables, start, records, obs, jax.random.PRNGKey(1), True, False,
+                                      drop).logits, static_argnums=0)
+    plain, parallel, scan = (run(replay.parallel_replay, None), run(replay.parallel_replay, hidden),
+                             run(replay.scan_replay, hidden))
+    np.testing.assert_allclose(parallel, scan, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(parallel[:first_hidden], plain[:first_hidden])
+    assert float(jnp.abs(parallel[first_hidden] - plain[first_hidden]).max()) > 1e-6
+
+
+def test_hide_previous_actions():
+    prev = jnp.array([[0, 1], [2, 3]], jnp.int32)
+    hidden = jnp.array([[True, False], [False, True]])
+    np.testing.assert_array_equal(replay.hide_previous_actions(prev, hidden), [[policy.NO_ACTION, 1], [2, policy.NO_ACTION]])
+    assert replay.hide_previous_actions(prev, None) is prev

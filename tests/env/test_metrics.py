@@ -11,6 +11,7 @@ from memonav_jax.env.metrics import (
     EpisodeRecord,
     SummaryConfig,
     batch_from_records,
+    change_accuracy,
     episode_metrics,
     markdown_table,
     mean_interval,
@@ -207,6 +208,23 @@ def test_per_action_accuracy_by_hand():
             {"acc/stop": 1.0, "acc/forward": 0.5, "acc/left": 0.0, "acc/right": 0.0})
     with pytest.raises(ValueError, match="logits"):
         per_action_accuracy(np.zeros((2, 3, 5)), labels, valid)
+
+
+def test_change_accuracy_by_hand():
+    # one env over 5 steps: fed (executed) actions 1 1 2 2 0, labels 1 2 2 3 0, episode start at step 3.
+    # Counted: steps 1, 2, 4 (step 0 has no fed previous action, step 3 starts an episode).
+    # Changed (label != previous fed action): step 1 (2 vs 1), step 4 (0 vs 2); step 2 (2 vs 2) is a copy.
+    # Argmax 2 at step 1 (right), 3 at step 4 (wrong): accuracy 1 of 2, share 2 of 3.
+    fed = np.array([[1], [1], [2], [2], [0]])
+    labels = np.array([[1], [2], [2], [3], [0]])
+    starts = np.array([[True], [False], [False], [True], [False]])
+    argmax = np.array([[1], [2], [0], [3], [3]])
+    logits = np.eye(4)[argmax] * 5.0
+    for backend in (np.asarray, jnp.asarray):
+        out = change_accuracy(backend(logits), backend(labels), backend(fed), backend(starts))
+        assert {k: float(v) for k, v in out.items()} == pytest.approx({"acc/change": 0.5, "change_share": 2 / 3})
+    with pytest.raises(ValueError, match="fed_actions"):
+        change_accuracy(logits, labels, fed[:3], starts)
 
 
 def test_summarise_normal_interval_by_hand():

@@ -21,6 +21,8 @@ import optax
 import pytest
 
 from memonav_jax import world
+from memonav_jax.config import load_config
+from memonav_jax.configlib import ConfigError
 from memonav_jax.acting import imitation
 from memonav_jax.agent import policy
 from memonav_jax.env import episodes, geodesic
@@ -135,6 +137,27 @@ def test_a_frozen_f_vis_gets_no_gradient_and_the_rest_does(frozen_bc_on_clip):
     grads, norm = dict(grads), jax.jit(optax.global_norm)
     assert float(norm(grads.pop("visual_encoder"))) == 0.0
     assert float(norm(grads)) > 0.0
+
+
+@pytest.mark.slow
+def test_previous_action_dropout_reaches_bc_and_the_change_accuracy_is_logged(setup, episodes_at_start,
+                                                                             frozen_bc_on_clip):
+    _, clip = episodes_at_start
+    state, (_, kept) = frozen_bc_on_clip
+    dropping = dataclasses.replace(setup.cfg.bc, vis_lr_scale=0.0, prev_action_dropout=0.5)
+    start = policy.initial_agent_state(setup.cfg.agent, setup.B)
+    parts = jax.jit(lambda st: bc.bc_loss(st.params, st, setup.actor, dropping, setup.params, start, clip,
+                                          jax.random.PRNGKey(5))[1])(state)
+    assert abs(float(parts["action_ce"]) - float(kept["action_ce"])) > 1e-6
+    assert 0.0 < float(kept["change_share"]) < 1.0 and 0.0 <= float(kept["acc/change"]) <= 1.0
+
+
+@pytest.mark.parametrize("section", ["bc", "dagger"])
+@pytest.mark.parametrize("rate", ["-0.1", "1.0"])
+def test_a_previous_action_dropout_outside_0_1_is_refused_with_its_key(section, rate):
+    with pytest.raises(ConfigError, match=rf"{section}\.prev_action_dropout must be a probability in \[0, 1\)"):
+        load_config(None, [f"{section}.prev_action_dropout={rate}"])
+    assert getattr(load_config(None, [f"{section}.prev_action_dropout=0.25"]), section).prev_action_dropout == 0.25
 
 
 def test_beta_schedule_runs_from_start_to_end():
