@@ -105,16 +105,18 @@ def cost_per_item(fn, fn_args, items: int) -> dict:
             "mb_accessed_per_item": cost.get("bytes accessed", 0.0) / items / 1e6}
 
 
-def ppo_gflop_per_env_step(gflop: dict[str, float], epochs: int, remat: bool) -> float:
+def ppo_gflop_per_env_step(gflop: dict[str, float], epochs: int, remat: bool, train_vis: bool = True) -> float:
     """Model GFLOP of one PPO env-step from the pieces' GFLOP per item (`cost_per_item`).
 
     The rollout renders, runs F_loc, F_vis and the agent step; each epoch's replay re-renders and
     runs F_vis and the agent step with gradients, and their forwards once more when rematerialised.
+    train_vis False (a frozen F_vis): the replay runs F_vis forward once, with no backward to
+    rematerialise it for.
     """
     rollout = gflop["render"] + gflop["f_loc"] + gflop["f_vis_forward"] + gflop["agent_forward"]
-    replay = gflop["render"] + gflop["f_vis_grad"] + gflop["agent_grad"]
+    replay = gflop["render"] + (gflop["f_vis_grad"] if train_vis else gflop["f_vis_forward"]) + gflop["agent_grad"]
     if remat:
-        replay += gflop["f_vis_forward"] + gflop["agent_forward"]
+        replay += (gflop["f_vis_forward"] if train_vis else 0.0) + gflop["agent_forward"]
     return rollout + epochs * replay
 
 

@@ -114,22 +114,25 @@ def host_cpu():
         return None
 
 
-def bc_gflop_per_env_step(gflop: dict[str, float]) -> float:
+def bc_gflop_per_env_step(gflop: dict[str, float], train_vis: bool = True) -> float:
     """Model GFLOP of one BC env-step: the expert's step rendered once for F_loc, then the replay
-    (render, F_vis and the agent step with gradients, their forwards again when rematerialised)."""
+    (render, F_vis and the agent step with gradients, their forwards again when rematerialised).
+    train_vis False (a frozen F_vis, `vis_lr_scale` 0): F_vis runs forward once, without backward."""
     expert = gflop["render"] + gflop["f_loc"]
-    replay = 2 * gflop["render"] + gflop["f_vis_grad"] + gflop["f_vis_forward"] + gflop["agent_grad"] + gflop["agent_forward"]
+    vis = gflop["f_vis_grad"] + gflop["f_vis_forward"] if train_vis else gflop["f_vis_forward"]
+    replay = 2 * gflop["render"] + vis + gflop["agent_grad"] + gflop["agent_forward"]
     return expert + replay
 
 
 def model_gflop_per_env_step(stage: str, actor, cfg, params, state, key) -> float:
     """Model GFLOP of one env-step of `stage`, from the pieces compiled alone."""
     gflop = piece_gflop(actor, cfg, params, state.variables, state.loc_variables, key)
+    train_vis = getattr(cfg, stage).vis_lr_scale > 0
     if stage == "bc":
-        return bc_gflop_per_env_step(gflop)
+        return bc_gflop_per_env_step(gflop, train_vis)
     if stage == "dagger":  # PPO's rollout (the expert's labels cost no model FLOPs), one replay pass
-        return bench_pieces.ppo_gflop_per_env_step(gflop, 1, cfg.dagger.remat)
-    return bench_pieces.ppo_gflop_per_env_step(gflop, cfg.ppo.epochs, cfg.ppo.remat)
+        return bench_pieces.ppo_gflop_per_env_step(gflop, 1, cfg.dagger.remat, train_vis)
+    return bench_pieces.ppo_gflop_per_env_step(gflop, cfg.ppo.epochs, cfg.ppo.remat, train_vis)
 
 
 def peak_bytes() -> int | None:

@@ -78,6 +78,8 @@ def test_bc_flop_model_counts_the_expert_render_and_the_rematerialised_replay():
     expert, replay = 1 + 10, 1 + 1000 + 1e5
     rematerialised = 1 + 100 + 1e4
     assert bench_train.bc_gflop_per_env_step(gflop) == expert + replay + rematerialised
+    # a frozen F_vis (vis_lr_scale 0): its forward once, no backward
+    assert bench_train.bc_gflop_per_env_step(gflop, train_vis=False) == expert + (1 + 100 + 1e5) + (1 + 1e4)
 
 
 def test_bench_train_refuses_a_parallel_replay_where_it_is_not_exact(capsys):
@@ -91,6 +93,8 @@ def test_ppo_flop_model_adds_the_rollout_and_each_epochs_replay():
     rollout, replay = 1 + 10 + 100 + 1e4, 1 + 1000 + 1e5
     assert bench_pieces.ppo_gflop_per_env_step(gflop, epochs=2, remat=False) == rollout + 2 * replay
     assert bench_pieces.ppo_gflop_per_env_step(gflop, epochs=3, remat=True) == rollout + 3 * (replay + 100 + 1e4)
+    frozen_replay = 1 + 100 + 1e5 + 1e4  # render, F_vis forward, agent step with gradient, its rematerialised forward
+    assert bench_pieces.ppo_gflop_per_env_step(gflop, epochs=2, remat=True, train_vis=False) == rollout + 2 * frozen_replay
 
 
 def test_bench_train_refuses_bad_input_with_a_message(capsys):
