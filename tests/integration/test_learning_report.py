@@ -33,7 +33,8 @@ def test_learning_report_measures_both_stages_on_both_pools(capsys):
     assert learning_report.main(argv) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     imitation = [r["imitation"] for r in rows if "imitation" in r]
-    assert len(imitation) == 1 and set(imitation[0]) == {"accuracy", "acc/stop", "acc/forward", "acc/left", "acc/right"}
+    assert len(imitation) == 1 and set(imitation[0]) == {"accuracy", "acc/stop", "acc/forward", "acc/left", "acc/right",
+                                                           "acc/change"}
     assert all(0.0 <= v <= 1.0 for v in imitation[0].values())
     assert all(r["train_on_shuffled_goals"] and r["vis_from_probe"] == 2 for r in rows)
     rows = [r for r in rows if "imitation" not in r]
