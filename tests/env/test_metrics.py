@@ -211,11 +211,11 @@ def test_per_action_accuracy_by_hand():
 
 
 def test_change_accuracy_by_hand():
-    # one env over 5 steps: fed (executed) actions 1 1 2 2 0, labels 1 2 2 3 0, episode start at step 3.
+    # one env over 5 steps: fed (executed) actions 1 2 2 2 0, labels 1 2 2 3 0, episode start at step 3.
     # Counted: steps 1, 2, 4 (step 0 has no fed previous action, step 3 starts an episode).
-    # Changed (label != previous fed action): step 1 (2 vs 1), step 4 (0 vs 2); step 2 (2 vs 2) is a copy.
-    # Argmax 2 at step 1 (right), 3 at step 4 (wrong): accuracy 1 of 2, share 2 of 3.
-    fed = np.array([[1], [1], [2], [2], [0]])
+    # Changed (label at t != action fed from t − 1): step 1 (2 vs 1), step 4 (0 vs 2); step 2 (2 vs 2) is
+    # a copy.  Argmax 2 at step 1 (right), 3 at step 4 (wrong): accuracy 1 of 2, share 2 of 3.
+    fed = np.array([[1], [2], [2], [2], [0]])
     labels = np.array([[1], [2], [2], [3], [0]])
     starts = np.array([[True], [False], [False], [True], [False]])
     argmax = np.array([[1], [2], [0], [3], [3]])
