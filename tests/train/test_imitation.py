@@ -129,6 +129,10 @@ def test_beta_one_reproduces_bc_on_the_same_episodes(setup, episodes_at_start, f
                                                                 r, k)[1]["action_ce"])
     np.testing.assert_allclose(dagger_ce(state, segment, returns, jax.random.PRNGKey(5)), bc_parts["action_ce"],
                                rtol=1e-5)
+    dropping = dataclasses.replace(cfg.dagger, prev_action_dropout=0.5)
+    dropped_ce = jax.jit(lambda st, sg, r, k: dagger.dagger_loss(st.params, st, actor, dropping, params, start, sg,
+                                                                 r, k)[1]["action_ce"])
+    assert abs(float(dropped_ce(state, segment, returns, jax.random.PRNGKey(5))) - float(bc_parts["action_ce"])) > 1e-6
 
 
 @pytest.mark.slow
