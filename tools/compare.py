@@ -104,8 +104,23 @@ def env_steps_of(run_dir: Path) -> int:
     return int(sum(per_update[s] * updates[s] for s in cfg.run.stages if s in per_update))
 
 
-def train(exp: Experiment, model: str, runner: Runner) -> dict:
-    """Trains `model` unless its run is finished; returns its done.json record."""
+def run_finished(run_dir: Path) -> bool:
+    from memonav_jax.train.job import run_finished as finished
+
+    return finished(run_dir)
+
+
+def add_train_wall(run_dir: Path, seconds: float) -> float:
+    """Adds one call's training wall clock to the run's total (kept across resumed calls); returns the total."""
+    path = run_dir / "train_wall_s.json"
+    total = (json.loads(path.read_text())["train_wall_s"] if path.exists() else 0.0) + seconds
+    path.write_text(json.dumps({"train_wall_s": total}))
+    return total
+
+
+def train(exp: Experiment, model: str, runner: Runner, finished: Callable[[Path], bool] = run_finished) -> dict | None:
+    """Trains `model` unless its run is finished; returns its done.json record, or None when the
+    training stopped before its end (`run.time_limit_s`): the next call resumes it."""
     done = exp.run_dir(model) / "done.json"
     if done.exists():
         return json.loads(done.read_text())
@@ -114,7 +129,12 @@ def train(exp: Experiment, model: str, runner: Runner) -> dict:
     if status != 0:
         error_exit(f"training {model} failed with exit status {status}; fix it and run the same command "
                    "again: the run resumes from its last checkpoint", status=status or 1)
-    record = {"model": model, "commit": git_commit(), "train_wall_s": round(time.time() - start, 1),
+    wall_s = add_train_wall(exp.run_dir(model), time.time() - start)
+    if not finished(exp.run_dir(model)):
+        print(f"{model}: training stopped before its end; it is not evaluated: run the same command again to "
+              "continue it", flush=True)
+        return None
+    record = {"model": model, "commit": git_commit(), "train_wall_s": round(wall_s, 1),
               "env_steps": env_steps_of(exp.run_dir(model)), "agent_overrides": list(MODELS[model]),
               "recipe": exp.config, "recipe_overrides": list(exp.overrides), "finished": time.strftime("%Y-%m-%d")}
     done.write_text(json.dumps(record, indent=1))
@@ -165,11 +185,14 @@ def table(exp: Experiment, models: Sequence[str] = tuple(MODELS)) -> str:
     return "\n".join(rows) + "\n"
 
 
-def run(exp: Experiment, models: Sequence[str], datasets: Sequence[str], runner: Runner = subprocess_runner) -> str:
+def run(exp: Experiment, models: Sequence[str], datasets: Sequence[str], runner: Runner = subprocess_runner,
+        finished: Callable[[Path], bool] = run_finished) -> str:
     """Trains and evaluates what is missing, then writes and returns table.md."""
     exp.out.mkdir(parents=True, exist_ok=True)
     for model in models:
-        training = train(exp, model, runner)
+        training = train(exp, model, runner, finished)
+        if training is None:
+            continue
         for dataset in datasets:
             evaluate(exp, model, dataset, training, runner)
     text = table(exp)

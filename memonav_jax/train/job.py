@@ -617,3 +617,18 @@ def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: boo
                 job.ahead.close()
             job.logger.close()
         return variables, loc_variables
+
+
+def run_finished(run_dir: str | Path) -> bool:
+    """True when the run in `run_dir` has checkpointed the end of its last stage.
+
+    False for a run stopped by `run.time_limit_s`, a preemption or a signal, and for a
+    directory with no checkpoint."""
+    folder = Path(run_dir) / "checkpoints"
+    if not folder.is_dir():
+        return False
+    checkpoints = Checkpointer(folder, create=False)
+    if checkpoints.latest_step() is None:
+        return False
+    meta = checkpoints.read_meta()
+    return bool(meta.get("completed")) and meta["stage"] == meta["config"]["run"]["stages"][-1]

@@ -21,9 +21,14 @@ def fake_summary(value: float) -> dict:
 class FakeRunner:
     """Stands in for the train / evaluate subprocesses and records what was asked of it."""
 
-    def __init__(self, train_status: int = 0):
+    def __init__(self, train_status: int = 0, stops_early: int = 0):
         self.commands: list[list[str]] = []
         self.train_status = train_status
+        self.stops_early = stops_early  # this many training calls end at run.time_limit_s
+
+    def finished(self, run_dir: Path) -> bool:
+        trained = sum(c[2] == "memonav_jax.train" and str(run_dir) in c for c in self.commands)
+        return trained > self.stops_early
 
     def __call__(self, command: list[str]) -> int:
         self.commands.append(command)
@@ -42,13 +47,17 @@ class FakeRunner:
         return [c[2] for c in self.commands]
 
 
+def run(exp: compare.Experiment, models, datasets, runner: FakeRunner) -> str:
+    return compare.run(exp, models, datasets, runner, finished=runner.finished)
+
+
 def experiment(tmp_path) -> compare.Experiment:
     return compare.Experiment(config="configs/quick.yaml", out=tmp_path / "cmp", overrides=("bc.updates=3",))
 
 
 def test_runs_what_is_missing_and_nothing_twice(tmp_path):
     exp, runner = experiment(tmp_path), FakeRunner()
-    compare.run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_2goal"], runner)
+    run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_2goal"], runner)
     assert runner.kinds() == ["memonav_jax.train"] + ["memonav_jax.evaluate"] * 2 + \
         ["memonav_jax.train"] + ["memonav_jax.evaluate"] * 2
     train = runner.commands[0]
@@ -60,10 +69,10 @@ def test_runs_what_is_missing_and_nothing_twice(tmp_path):
         (cfg.dagger.num_envs * cfg.dagger.rollout_len * cfg.dagger.updates if "dagger" in cfg.run.stages else 0)
 
     again = FakeRunner()
-    compare.run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_2goal"], again)
+    run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_2goal"], again)
     assert again.commands == []
     exp.result_path("vgm", "test_2goal").unlink()
-    compare.run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_2goal"], again)
+    run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_2goal"], again)
     assert again.kinds() == ["memonav_jax.evaluate"]
 
 
@@ -71,8 +80,21 @@ def test_an_unfinished_run_is_resumed(tmp_path):
     exp = experiment(tmp_path)
     (exp.run_dir("vgm") / "checkpoints").mkdir(parents=True)
     runner = FakeRunner()
-    compare.run(exp, ["vgm"], ["test_1goal_hard"], runner)
+    run(exp, ["vgm"], ["test_1goal_hard"], runner)
     assert "--resume" in runner.commands[0]
+
+
+def test_a_training_stopped_by_its_time_limit_is_resumed_and_only_then_evaluated(tmp_path, capsys):
+    exp, runner = experiment(tmp_path), FakeRunner(stops_early=1)
+    run(exp, ["vgm"], ["test_1goal_hard"], runner)
+    assert runner.kinds() == ["memonav_jax.train"]
+    assert "training stopped before its end" in capsys.readouterr().out
+    assert not (exp.run_dir("vgm") / "done.json").exists() and not exp.result_path("vgm", "test_1goal_hard").exists()
+    run(exp, ["vgm"], ["test_1goal_hard"], runner)
+    assert runner.kinds() == ["memonav_jax.train"] * 2 + ["memonav_jax.evaluate"]
+    assert "--resume" in runner.commands[1]
+    walls = json.loads((exp.run_dir("vgm") / "train_wall_s.json").read_text())["train_wall_s"]
+    assert json.loads((exp.run_dir("vgm") / "done.json").read_text())["train_wall_s"] == round(walls, 1)
 
 
 def test_a_failed_training_stops_with_its_status_and_writes_no_result(tmp_path, capsys):
@@ -80,7 +102,7 @@ def test_a_failed_training_stops_with_its_status_and_writes_no_result(tmp_path, 
 
     exp = experiment(tmp_path)
     with pytest.raises(ErrorExit) as info:
-        compare.run(exp, ["vgm"], ["test_1goal_hard"], FakeRunner(train_status=3))
+        run(exp, ["vgm"], ["test_1goal_hard"], FakeRunner(train_status=3))
     assert info.value.code == 3
     assert "training vgm failed" in capsys.readouterr().err
     assert not exp.result_path("vgm", "test_1goal_hard").exists()
@@ -89,7 +111,7 @@ def test_a_failed_training_stops_with_its_status_and_writes_no_result(tmp_path, 
 
 def test_table_has_one_row_per_model_with_intervals(tmp_path):
     exp = experiment(tmp_path)
-    compare.run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_4goal"], FakeRunner())
+    run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_4goal"], FakeRunner())
     text = (exp.out / "table.md").read_text()
     lines = text.strip().splitlines()
     assert len(lines) == 4 and lines[2].startswith("| memonav |") and lines[3].startswith("| vgm |")

@@ -66,3 +66,23 @@ def test_resume_drops_later_records_and_a_line_cut_short_by_a_kill(tmp_path):
     assert [json.loads(x)["step"] for x in path.read_text().splitlines()] == [1, 2]
     RunLogger(tmp_path, tensorboard=False).close()  # a new run in the same directory starts a new log
     assert path.read_text() == ""
+
+
+@pytest.mark.parametrize("stage, completed, expected", [
+    ("ppo", True, True),    # the last stage checkpointed at its end
+    ("ppo", False, False),  # stopped inside the last stage (run.time_limit_s)
+    ("bc", True, False),    # between stages: PPO still to run
+])
+def test_run_finished_reads_the_latest_checkpoint(tmp_path, stage, completed, expected):
+    import numpy as np
+
+    from memonav_jax import configlib
+    from memonav_jax.checkpoint import Checkpointer
+    from memonav_jax.config import load_config
+    from memonav_jax.train.job import run_finished
+
+    cfg = load_config("configs/quick.yaml", ["run.stages=[bc, ppo]"])
+    meta = {"stage": stage, "stage_update": 3, "completed": completed, "config": configlib.to_dict(cfg)}
+    assert not run_finished(tmp_path)  # no checkpoint yet
+    Checkpointer(tmp_path / "checkpoints").save(3, {"update": np.int32(3)}, meta)
+    assert run_finished(tmp_path) is expected
