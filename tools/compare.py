@@ -84,11 +84,10 @@ def subprocess_runner(command: list[str]) -> int:
 
 
 def git_commit() -> str:
-    try:
-        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True,
-                                       stderr=subprocess.DEVNULL).strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+    """The commit of the running code (`$MEMONAV_COMMIT` where it runs from a copy without .git)."""
+    from memonav_jax.provenance import code_commit
+
+    return code_commit() or "unknown"
 
 
 def env_steps_of(run_dir: Path) -> int:
