@@ -66,15 +66,21 @@ class Experiment:
 
     def train_command(self, model: str) -> list[str]:
         run_dir = self.run_dir(model)
-        resume = ["--resume"] if (run_dir / "checkpoints").is_dir() else []
+        resume = ["--resume"] if has_checkpoint(run_dir) else []
         return [sys.executable, "-m", "memonav_jax.train", "--config", self.config, "--run-dir", str(run_dir),
-                *resume, *self.overrides, *MODELS[model]]
+                "--no-tensorboard", *resume, *self.overrides, *MODELS[model]]
 
     def evaluate_command(self, model: str, dataset: str, out: Path) -> list[str]:
         limit = ["--limit", str(self.limit)] if self.limit else []
         return [sys.executable, "-m", "memonav_jax.evaluate", "--checkpoint", str(self.run_dir(model)),
                 "--episodes", str(self.episodes_dir / f"{dataset}.json"), "--noise", "--forget", str(self.forget),
                 *limit, "--out", str(out)]
+
+
+def has_checkpoint(run_dir: Path) -> bool:
+    """True when the run's checkpoint folder holds a saved step (a failed first start leaves it empty)."""
+    folder = run_dir / "checkpoints"
+    return folder.is_dir() and any(p.name.isdigit() for p in folder.iterdir())
 
 
 def subprocess_runner(command: list[str]) -> int:
@@ -109,6 +115,13 @@ def run_finished(run_dir: Path) -> bool:
     return finished(run_dir)
 
 
+def recipe_overrides(overrides: Sequence[str]) -> list[str]:
+    """The overrides that define the recipe: bookkeeping ones (run.time_limit_s, ...) left out."""
+    from memonav_jax.train.job import BOOKKEEPING_KEYS
+
+    return [o for o in overrides if o.split("=", 1)[0] not in BOOKKEEPING_KEYS]
+
+
 def add_train_wall(run_dir: Path, seconds: float) -> float:
     """Adds one call's training wall clock to the run's total (kept across resumed calls); returns the total."""
     path = run_dir / "train_wall_s.json"
@@ -135,7 +148,7 @@ def train(exp: Experiment, model: str, runner: Runner, finished: Callable[[Path]
         return None
     record = {"model": model, "commit": git_commit(), "train_wall_s": round(wall_s, 1),
               "env_steps": env_steps_of(exp.run_dir(model)), "agent_overrides": list(MODELS[model]),
-              "recipe": exp.config, "recipe_overrides": list(exp.overrides), "finished": time.strftime("%Y-%m-%d")}
+              "recipe": exp.config, "recipe_overrides": recipe_overrides(exp.overrides), "finished": time.strftime("%Y-%m-%d")}
     done.write_text(json.dumps(record, indent=1))
     return record
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,9 +27,13 @@ class RunLogger:
         self.file = self.path.open("a" if resume_step is not None else "w")
         self.writer = None
         if tensorboard:
-            from tensorboardX import SummaryWriter
-
-            self.writer = SummaryWriter(str(Path(run_dir) / "tensorboard"))
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:
+                print("warning: tensorboardX is not installed, so metrics go to metrics.jsonl only "
+                      "(pip install tensorboardx, or pass --no-tensorboard to silence this)", file=sys.stderr)
+            else:
+                self.writer = SummaryWriter(str(Path(run_dir) / "tensorboard"))
 
     def log(self, step: int, metrics: dict) -> dict:
         """Writes one record; returns the metrics as plain floats."""

@@ -85,7 +85,9 @@ def test_an_unfinished_run_is_resumed(tmp_path):
 
 
 def test_a_training_stopped_by_its_time_limit_is_resumed_and_only_then_evaluated(tmp_path, capsys):
-    exp, runner = experiment(tmp_path), FakeRunner(stops_early=1)
+    exp = compare.Experiment(config="configs/quick.yaml", out=tmp_path / "cmp",
+                             overrides=("bc.updates=3", "run.time_limit_s=60"))
+    runner = FakeRunner(stops_early=1)
     run(exp, ["vgm"], ["test_1goal_hard"], runner)
     assert runner.kinds() == ["memonav_jax.train"]
     assert "training stopped before its end" in capsys.readouterr().out
@@ -94,7 +96,9 @@ def test_a_training_stopped_by_its_time_limit_is_resumed_and_only_then_evaluated
     assert runner.kinds() == ["memonav_jax.train"] * 2 + ["memonav_jax.evaluate"]
     assert "--resume" in runner.commands[1]
     walls = json.loads((exp.run_dir("vgm") / "train_wall_s.json").read_text())["train_wall_s"]
-    assert json.loads((exp.run_dir("vgm") / "done.json").read_text())["train_wall_s"] == round(walls, 1)
+    record = json.loads((exp.run_dir("vgm") / "done.json").read_text())
+    assert record["train_wall_s"] == round(walls, 1)
+    assert record["recipe_overrides"] == ["bc.updates=3"]  # the time limit is bookkeeping, not the recipe
 
 
 def test_a_failed_training_stops_with_its_status_and_writes_no_result(tmp_path, capsys):

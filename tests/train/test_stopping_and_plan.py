@@ -86,3 +86,14 @@ def test_run_finished_reads_the_latest_checkpoint(tmp_path, stage, completed, ex
     assert not run_finished(tmp_path)  # no checkpoint yet
     Checkpointer(tmp_path / "checkpoints").save(3, {"update": np.int32(3)}, meta)
     assert run_finished(tmp_path) is expected
+
+
+def test_a_missing_tensorboardx_is_a_warning_and_the_metrics_still_go_to_jsonl(tmp_path, monkeypatch, capsys):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "tensorboardX", None)  # import fails as if not installed
+    logger = RunLogger(tmp_path, tensorboard=True)
+    logger.log(1, {"bc/accuracy": 0.5})
+    logger.close()
+    assert "tensorboardX is not installed" in capsys.readouterr().err
+    assert json.loads((tmp_path / "metrics.jsonl").read_text()) == {"step": 1, "bc/accuracy": 0.5}
