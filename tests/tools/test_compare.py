@@ -34,7 +34,7 @@ class FakeRunner:
         self.commands.append(command)
         if command[2] == "memonav_jax.train":
             run_dir = Path(command[command.index("--run-dir") + 1])
-            (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+            (run_dir / "checkpoints" / "1").mkdir(parents=True, exist_ok=True)
             configlib.save_yaml(tiny_config(), run_dir / "config.yaml")
             return self.train_status
         dataset = Path(command[command.index("--episodes") + 1]).stem
@@ -76,12 +76,13 @@ def test_runs_what_is_missing_and_nothing_twice(tmp_path):
     assert again.kinds() == ["memonav_jax.evaluate"]
 
 
-def test_an_unfinished_run_is_resumed(tmp_path):
+def test_an_unfinished_run_is_resumed_and_an_empty_checkpoint_folder_starts_afresh(tmp_path):
     exp = experiment(tmp_path)
-    (exp.run_dir("vgm") / "checkpoints").mkdir(parents=True)
+    (exp.run_dir("vgm") / "checkpoints").mkdir(parents=True)  # a first start that failed before saving
+    (exp.run_dir("memonav") / "checkpoints" / "50").mkdir(parents=True)
     runner = FakeRunner()
-    run(exp, ["vgm"], ["test_1goal_hard"], runner)
-    assert "--resume" in runner.commands[0]
+    run(exp, ["vgm", "memonav"], ["test_1goal_hard"], runner)
+    assert "--resume" not in runner.commands[0] and "--resume" in runner.commands[2]
 
 
 def test_a_training_stopped_by_its_time_limit_is_resumed_and_only_then_evaluated(tmp_path, capsys):
