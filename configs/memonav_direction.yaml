@@ -5,7 +5,7 @@
 # bearing head as BC's auxiliary loss.  BC runs at lr 5e-4: the reference's 1e-4 was set for 16
 # clips per batch (this batch has 256), and at quick sizes in houses a 3x rate is what makes STOP
 # depend on the distance to the goal (docs/RESULTS.md).  On the trivial room this recipe finds the
-# goal (greedy SR 0.97 held out); at paper scale, with lr 1e-4, it reached 1.5 % SR (docs/RESULTS.md).
+# goal (greedy SR 0.97 held out); at paper scale it reached 1.5 % SR with lr 1e-4 and with 5e-4 (docs/RESULTS.md).
 base: memonav.yaml
 vis_pretrain: {steps: 1000, batch: 256}
 agent: {bearing_head: true}
