@@ -108,3 +108,18 @@ def check_finite_structure(like: Any, tree: Any, where: Path) -> None:
     for a, b in zip(jax.tree_util.tree_leaves(like), jax.tree_util.tree_leaves(tree)):
         if np.shape(a) != np.shape(b):
             raise CheckpointError(f"checkpoint {where} has an array of shape {np.shape(b)} where {np.shape(a)} was expected")
+
+
+def run_finished(run_dir: str | Path) -> bool:
+    """True when the run in `run_dir` has checkpointed the end of its last stage.
+
+    False for a run stopped by `run.time_limit_s`, a preemption or a signal, and for a
+    directory with no checkpoint."""
+    folder = Path(run_dir) / "checkpoints"
+    if not folder.is_dir():
+        return False
+    checkpoints = Checkpointer(folder, create=False)
+    if checkpoints.latest_step() is None:
+        return False
+    meta = checkpoints.read_meta()
+    return bool(meta.get("completed")) and meta["stage"] == meta["config"]["run"]["stages"][-1]

@@ -283,6 +283,9 @@ class RunConfig:
     devices: int = 0  # 0 = all visible devices
     time_limit_s: float = 0.0  # > 0: checkpoint and stop after this many seconds (continue with --resume)
     compile_ahead: bool = True  # compile the later stages' updates on host threads while earlier ones run
+    # a run directory whose pretrained F_loc and F_vis (its encoders.msgpack) this run starts from instead
+    # of pretraining them; refused unless that run's config equals this one but for the model's keys
+    encoders_from: str = ""
 
     def __post_init__(self):
         _positive("run", self, "log_every", "checkpoint_every", "keep_checkpoints")
@@ -315,6 +318,11 @@ class Config:
             if getattr(self, stage).bearing_coef > 0 and not self.agent.bearing_head:
                 raise ValueError(f"{stage}.bearing_coef > 0 trains the bearing head: set agent.bearing_head=true "
                                  f"(or {stage}.bearing_coef=0)")
+
+
+# keys a run may change when resumed, and that are not part of what it trains (its recipe)
+BOOKKEEPING_KEYS = frozenset({"run.log_every", "run.checkpoint_every", "run.time_limit_s", "run.compile_ahead",
+                              "eval.every", "run.encoders_from"})
 
 
 def stage_lengths(cfg: Config) -> dict[str, int]:

@@ -360,6 +360,18 @@ def from_dict(cls: type, data: Mapping, path: str = "") -> Any:
     return _build(cls, data, path)
 
 
+def changed_keys(old: dict, new: dict, prefix: str = "") -> set[str]:
+    """Dotted keys whose values differ between two nested config dicts."""
+    keys = set()
+    for name in set(old) | set(new):
+        a, b, key = old.get(name), new.get(name), f"{prefix}{name}"
+        if isinstance(a, dict) and isinstance(b, dict):
+            keys |= changed_keys(a, b, f"{key}.")
+        elif a != b:
+            keys.add(key)
+    return keys
+
+
 def to_dict(cfg: Any) -> dict:
     """The config as plain YAML-ready data: nested dicts, lists for tuples, Python scalars."""
     _require_dataclass_instance(cfg)

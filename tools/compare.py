@@ -2,7 +2,7 @@
 
     python -m tools.compare --config configs/memonav.yaml --out results/compare \
         [--models memonav,vgm,cnnlstm] [--datasets test_1goal_hard,test_2goal] [--limit N] \
-        [--table-only] [key=value ...]
+        [--table-only] [--no-shared-encoders] [key=value ...]
 
 Each model is the recipe's config (`--config` plus the overrides given here, the same for every
 model) with the model's own agent settings (`MODELS`).  For each model, in `--out`:
@@ -14,7 +14,11 @@ model) with the model's own agent settings (`MODELS`).  For each model, in `--ou
                                 not redone;
   table.md                      SR / SPL on 1-goal and PR / PPL on 2-, 3-, 4-goal with 95 %
                                 intervals, one row per model, from whatever JSON exists.
-Models can be run one at a time (`--models vgm`); the table gathers them all.
+Models can be run one at a time (`--models vgm`); the table gathers them all.  A training
+stopped by `run.time_limit_s` is resumed by the next call and evaluated once it ends; a run made
+by another recipe is refused.  Every model after the first starts from the first run's pretrained
+F_loc and F_vis (`run.encoders_from`): the models differ only in keys that neither pretraining
+reads, so these are the encoders each would pretrain (`--no-shared-encoders` pretrains anew).
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ DATASETS = ("test_1goal_hard", "test_2goal", "test_3goal", "test_4goal")
 TABLE_COLUMNS = (("1-goal", "test_1goal_hard", "sr", "spl"), ("2-goal", "test_2goal", "pr", "ppl"),
                  ("3-goal", "test_3goal", "pr", "ppl"), ("4-goal", "test_4goal", "pr", "ppl"))
 Runner = Callable[[list[str]], int]
+ENCODERS_FILE = "encoders.msgpack"  # memonav_jax.train.encoders.TREE_FILE (not imported: that pulls in JAX)
 
 
 @dataclass(frozen=True)
@@ -57,6 +62,7 @@ class Experiment:
     episodes_dir: Path = Path("data/episodes")
     forget: float = 0.2
     limit: int | None = None
+    share_encoders: bool = True
 
     def run_dir(self, model: str) -> Path:
         return self.out / "runs" / model
@@ -64,11 +70,24 @@ class Experiment:
     def result_path(self, model: str, dataset: str) -> Path:
         return self.out / f"{model}__{dataset}.json"
 
+    def encoder_source(self, model: str) -> Path | None:
+        """The run of another model of this recipe whose pretrained F_loc and F_vis a new run of
+        `model` starts from (the same encoders it would pretrain: memonav_jax/train/encoders.py)."""
+        if not self.share_encoders or has_checkpoint(self.run_dir(model)):
+            return None
+        for other in MODELS:
+            ready = other != model and (self.run_dir(other) / ENCODERS_FILE).is_file()
+            if ready and not recipe_differences(self, other):
+                return self.run_dir(other)
+        return None
+
     def train_command(self, model: str) -> list[str]:
         run_dir = self.run_dir(model)
         resume = ["--resume"] if has_checkpoint(run_dir) else []
+        source = self.encoder_source(model)
+        shared = [f"run.encoders_from={source}"] if source else []
         return [sys.executable, "-m", "memonav_jax.train", "--config", self.config, "--run-dir", str(run_dir),
-                "--no-tensorboard", *resume, *self.overrides, *MODELS[model]]
+                "--no-tensorboard", *resume, *self.overrides, *MODELS[model], *shared]
 
     def evaluate_command(self, model: str, dataset: str, out: Path) -> list[str]:
         limit = ["--limit", str(self.limit)] if self.limit else []
@@ -110,14 +129,14 @@ def env_steps_of(run_dir: Path) -> int:
 
 
 def run_finished(run_dir: Path) -> bool:
-    from memonav_jax.train.job import run_finished as finished
+    from memonav_jax.checkpoint import run_finished as finished
 
     return finished(run_dir)
 
 
 def recipe_overrides(overrides: Sequence[str]) -> list[str]:
     """The overrides that define the recipe: bookkeeping ones (run.time_limit_s, ...) left out."""
-    from memonav_jax.train.job import BOOKKEEPING_KEYS
+    from memonav_jax.config import BOOKKEEPING_KEYS
 
     return [o for o in overrides if o.split("=", 1)[0] not in BOOKKEEPING_KEYS]
 
@@ -130,9 +149,31 @@ def add_train_wall(run_dir: Path, seconds: float) -> float:
     return total
 
 
+def recipe_differences(exp: Experiment, model: str) -> list[str]:
+    """Config keys in which the existing run of `model` differs from what this experiment would
+    train (bookkeeping keys such as run.time_limit_s aside); [] when there is no run yet."""
+    saved = exp.run_dir(model) / "config.yaml"
+    if not saved.is_file():
+        return []
+    from memonav_jax import configlib
+    from memonav_jax.config import load_config
+    from memonav_jax.config import BOOKKEEPING_KEYS
+
+    expected = configlib.to_dict(load_config(exp.config, [*exp.overrides, *MODELS[model]]))
+    found = configlib.to_dict(load_config(str(saved)))
+    return sorted(configlib.changed_keys(found, expected) - BOOKKEEPING_KEYS)
+
+
 def train(exp: Experiment, model: str, runner: Runner, finished: Callable[[Path], bool] = run_finished) -> dict | None:
     """Trains `model` unless its run is finished; returns its done.json record, or None when the
-    training stopped before its end (`run.time_limit_s`): the next call resumes it."""
+    training stopped before its end (`run.time_limit_s`): the next call resumes it.  A run made
+    by another recipe is refused, so one table never mixes recipes."""
+    differences = recipe_differences(exp, model)
+    if differences:
+        shown = ", ".join(differences[:8]) + (f" and {len(differences) - 8} more" if len(differences) > 8 else "")
+        error_exit(f"{exp.run_dir(model)} was trained with another recipe ({shown} differ from --config "
+                   f"{exp.config} with these overrides): give another --out, or delete that run and its "
+                   f"{model}__*.json to train it again")
     done = exp.run_dir(model) / "done.json"
     if done.exists():
         return json.loads(done.read_text())
@@ -224,6 +265,9 @@ def parse_args(argv):
     p.add_argument("--forget", type=float, default=0.2, help="forgetting fraction p at test time (default 0.2)")
     p.add_argument("--limit", type=int, help="evaluate only the first N episodes of each dataset")
     p.add_argument("--table-only", action="store_true", help="only assemble table.md from the JSON present")
+    p.add_argument("--no-shared-encoders", action="store_true",
+                   help="pretrain F_loc and F_vis in every model's run (default: later models start from the first "
+                        "run's, which are the ones they would pretrain)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="recipe overrides, the same for every model")
     args = parse_with_overrides(p, argv)
     args.models = [m for m in args.models.split(",") if m]
@@ -247,7 +291,8 @@ def parse_args(argv):
 def main(argv=None) -> int:
     args = parse_args(argv)
     exp = Experiment(config=args.config, out=Path(args.out), overrides=tuple(args.overrides),
-                     episodes_dir=Path(args.episodes_dir), forget=args.forget, limit=args.limit)
+                     episodes_dir=Path(args.episodes_dir), forget=args.forget, limit=args.limit,
+                     share_encoders=not args.no_shared_encoders)
     text = table(exp) if args.table_only else run(exp, args.models, args.datasets)
     if args.table_only:
         exp.out.mkdir(parents=True, exist_ok=True)

@@ -54,6 +54,11 @@ def main(argv=None) -> int:
     with refusing(ConfigError):
         cfg = load_config(args.config, args.overrides)
     run_dir = args.run_dir or f"runs/{cfg.agent.variant}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if cfg.run.encoders_from and not args.resume:
+        from memonav_jax.train import encoders
+
+        with refusing(CheckpointError):
+            encoders.require(cfg.run.encoders_from)
 
     from memonav_jax import compilation, parallel
     from memonav_jax.train import job

@@ -28,9 +28,9 @@ from memonav_jax.acting.actor import Actor
 from memonav_jax.acting.replay import replay_mode
 from memonav_jax.agent import policy
 from memonav_jax.checkpoint import Checkpointer, CheckpointError
-from memonav_jax.config import Config, env_steps_per_update, stage_lengths
+from memonav_jax.config import BOOKKEEPING_KEYS, Config, env_steps_per_update, stage_lengths
 from memonav_jax.evaluate.batch import evaluate_pool
-from memonav_jax.train import bc, dagger, direction, ppo, pretrain
+from memonav_jax.train import bc, dagger, direction, encoders, ppo, pretrain
 from memonav_jax.train.ahead import AheadCompiler, safe_to_compile_ahead
 from memonav_jax.train.logging import RunLogger, progress_bar, short_postfix
 from memonav_jax.train.plan import plan_lines, scene_generation_note
@@ -48,21 +48,7 @@ class Preempted(Exception):
 
 LENGTH_KEYS = {"pretrain": "pretrain.steps", "bc": "bc.updates", "dagger": "dagger.updates", "ppo": "ppo.updates"}
 POOL_PURPOSE = {"bc": 2, "ppo": 3, "dagger": 5}  # seeds the stages' pool rounds apart
-BOOKKEEPING_KEYS = frozenset({"run.log_every", "run.checkpoint_every", "run.time_limit_s", "run.compile_ahead",
-                              "eval.every"})
 POLICY_STAGES = ("bc", "dagger", "ppo")
-
-
-def changed_keys(old: dict, new: dict, prefix: str = "") -> set[str]:
-    """Dotted keys whose values differ between two nested config dicts."""
-    keys = set()
-    for name in set(old) | set(new):
-        a, b, key = old.get(name), new.get(name), f"{prefix}{name}"
-        if isinstance(a, dict) and isinstance(b, dict):
-            keys |= changed_keys(a, b, f"{key}.")
-        elif a != b:
-            keys.add(key)
-    return keys
 
 
 def resumable_keys(cfg: Config, stage: str) -> frozenset[str]:
@@ -93,6 +79,7 @@ class Job:
                                   f"`python -m memonav_jax.train --run-dir {self.run_dir} --resume`, or choose "
                                   "another --run-dir (nothing was overwritten)")
         self.resume_meta = self._resume_meta() if resume else None
+        self.shared_encoder_metrics: dict | None = None  # vis_pretrain's scores of `run.encoders_from`'s encoders
         configlib.save_yaml(cfg, self.run_dir / "config.yaml")
         self.env = world.make_env(cfg)
         try:
@@ -132,7 +119,7 @@ class Job:
         meta = self.checkpoints.read_meta()
         saved = meta.get("config")
         if saved is not None:
-            changed = changed_keys(saved, configlib.to_dict(self.cfg)) - resumable_keys(self.cfg, meta["stage"])
+            changed = configlib.changed_keys(saved, configlib.to_dict(self.cfg)) - resumable_keys(self.cfg, meta["stage"])
             if changed:
                 raise CheckpointError(
                     f"the checkpoint was written with another config ({', '.join(sorted(changed))} differ); resume "
@@ -168,7 +155,10 @@ class Job:
         return meta
 
     def skip(self, stage: str) -> bool:
-        """True for stages that finished before the checkpoint we resume from."""
+        """True for stages that finished before the checkpoint we resume from, and for `pretrain`
+        when the encoders come from another run (`run.encoders_from`)."""
+        if stage == "pretrain" and self.cfg.run.encoders_from:
+            return True
         if self.resume_meta is None:
             return False
         stages = list(self.cfg.run.stages)
@@ -411,8 +401,12 @@ def run_bc(job: Job, variables, loc_variables):
     fns = job.functions("bc")
     params0 = job.first_pool("bc")
     pretrained = {}
-    if cfg.vis_pretrain.steps and not job.resume_for("bc"):
-        variables, pretrained = run_vis_pretrain(job, variables, params0)
+    if job.shared_encoder_metrics is not None:
+        pretrained = job.shared_encoder_metrics
+    elif not job.resume_for("bc"):
+        if cfg.vis_pretrain.steps:
+            variables, pretrained = run_vis_pretrain(job, variables, params0)
+        encoders.save(job.run_dir, configlib.to_dict(cfg), variables, loc_variables, pretrained)
     state = new_train_state(variables, loc_variables, fns.optimizer, fns.state_key)
     streams = fns.new_carry(params0, 0)
     start = 0
@@ -591,6 +585,9 @@ def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: boo
         try:
             k_pol, k_loc = jax.random.split(jax.random.fold_in(job.key, 0))
             variables, loc_variables = fresh_policy(cfg, k_pol), fresh_loc(job.actor, cfg, k_loc)
+            if cfg.run.encoders_from and job.resume_meta is None:
+                variables, loc_variables, job.shared_encoder_metrics = encoders.load(
+                    cfg.run.encoders_from, configlib.to_dict(cfg), BOOKKEEPING_KEYS, variables, loc_variables)
             if cfg.run.compile_ahead and job.mesh.size == 1 and safe_to_compile_ahead():  # shardings are not known ahead
                 job.ahead = AheadCompiler()
                 for stage in cfg.run.stages:
@@ -617,18 +614,3 @@ def run(cfg: Config, run_dir: str | Path, resume: bool = False, tensorboard: boo
                 job.ahead.close()
             job.logger.close()
         return variables, loc_variables
-
-
-def run_finished(run_dir: str | Path) -> bool:
-    """True when the run in `run_dir` has checkpointed the end of its last stage.
-
-    False for a run stopped by `run.time_limit_s`, a preemption or a signal, and for a
-    directory with no checkpoint."""
-    folder = Path(run_dir) / "checkpoints"
-    if not folder.is_dir():
-        return False
-    checkpoints = Checkpointer(folder, create=False)
-    if checkpoints.latest_step() is None:
-        return False
-    meta = checkpoints.read_meta()
-    return bool(meta.get("completed")) and meta["stage"] == meta["config"]["run"]["stages"][-1]

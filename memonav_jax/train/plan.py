@@ -24,7 +24,9 @@ def stage_lines(cfg: Config, lengths: dict[str, int], resume_meta: dict | None) 
             line += f" × {per_update:,} env-steps = {updates * per_update:,} env-steps"
         elif stage == "pretrain":
             line += f" × {cfg.pretrain.batch} panorama pairs"
-        if index < resumed_at:
+        if stage == "pretrain" and cfg.run.encoders_from:
+            line += f"  (skipped: F_loc and F_vis from {cfg.run.encoders_from})"
+        elif index < resumed_at:
             line += "  (done)"
         elif index == resumed_at:
             line += f"  (resuming after update {resume_meta['stage_update']})"

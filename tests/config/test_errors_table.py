@@ -257,6 +257,8 @@ CASES = {
     "run-dir-resume-missing": resume_missing,
     "run-dir-resume-no-checkpoint": resume_without_checkpoint,
     "run-dir-holds-a-run": fresh_run_into_a_run,
+    "run-encoders-from-missing": lambda tmp_path, capsys: cli_error(
+        train_main(), ["--run-dir", str(tmp_path / "run"), f"run.encoders_from={tmp_path / 'nowhere'}"], capsys),
     "mjcf-needs-paths": config_case("scenes.source=mjcf"),
     "mjcf-path-missing": config_case_then_bank("scenes.source=mjcf", "scenes.paths=[nowhere/]"),
     "mjcf-too-wide": lambda tmp_path, capsys: mjcf_error(

@@ -6,9 +6,10 @@ import json
 from pathlib import Path
 
 import pytest
-from helpers import TINY, tiny_config
+from helpers import TINY
 
 from memonav_jax import configlib
+from memonav_jax.config import load_config
 from tools import compare
 
 
@@ -35,7 +36,8 @@ class FakeRunner:
         if command[2] == "memonav_jax.train":
             run_dir = Path(command[command.index("--run-dir") + 1])
             (run_dir / "checkpoints" / "1").mkdir(parents=True, exist_ok=True)
-            configlib.save_yaml(tiny_config(), run_dir / "config.yaml")
+            overrides = [c for c in command[command.index("--run-dir") + 2:] if "=" in c]
+            configlib.save_yaml(load_config(command[command.index("--config") + 1], overrides), run_dir / "config.yaml")
             return self.train_status
         dataset = Path(command[command.index("--episodes") + 1]).stem
         out = Path(command[command.index("--out") + 1])
@@ -63,7 +65,8 @@ def test_runs_what_is_missing_and_nothing_twice(tmp_path):
     train = runner.commands[0]
     assert "agent.variant=memonav" in train and "bc.updates=3" in train and "--resume" not in train
     record = json.loads(exp.result_path("vgm", "test_2goal").read_text())
-    cfg = tiny_config()
+    cfg = load_config(str(exp.run_dir("vgm") / "config.yaml"))
+    assert cfg.agent.variant == "vgm" and cfg.bc.updates == 3
     assert record["training"]["env_steps"] == cfg.bc.num_envs * cfg.bc.clip_len * cfg.bc.updates + \
         cfg.ppo.num_envs * cfg.ppo.rollout_len * cfg.ppo.updates + \
         (cfg.dagger.num_envs * cfg.dagger.rollout_len * cfg.dagger.updates if "dagger" in cfg.run.stages else 0)
@@ -100,6 +103,45 @@ def test_a_training_stopped_by_its_time_limit_is_resumed_and_only_then_evaluated
     record = json.loads((exp.run_dir("vgm") / "done.json").read_text())
     assert record["train_wall_s"] == round(walls, 1)
     assert record["recipe_overrides"] == ["bc.updates=3"]  # the time limit is bookkeeping, not the recipe
+
+
+def test_a_run_of_another_recipe_is_refused_and_kept(tmp_path, capsys):
+    from memonav_jax.cli import ErrorExit
+
+    exp = experiment(tmp_path)
+    run(exp, ["vgm"], ["test_1goal_hard"], FakeRunner())
+    longer = compare.Experiment(config=exp.config, out=exp.out, overrides=("bc.updates=4", "run.time_limit_s=60"))
+    runner = FakeRunner()
+    with pytest.raises(ErrorExit) as info:
+        run(longer, ["vgm"], ["test_1goal_hard"], runner)
+    assert info.value.code == 2 and runner.commands == []
+    assert "trained with another recipe (bc.updates differ" in capsys.readouterr().err
+    assert exp.result_path("vgm", "test_1goal_hard").exists()
+    same = compare.Experiment(config=exp.config, out=exp.out, overrides=("bc.updates=3", "run.time_limit_s=60"))
+    run(same, ["vgm"], ["test_1goal_hard"], runner)  # a bookkeeping key is not the recipe
+    assert runner.commands == []
+
+
+def test_later_models_start_from_the_first_runs_encoders_unless_told_not_to(tmp_path):
+    class WritesEncoders(FakeRunner):
+        def __call__(self, command):
+            status = super().__call__(command)
+            if command[2] == "memonav_jax.train":
+                (Path(command[command.index("--run-dir") + 1]) / compare.ENCODERS_FILE).write_bytes(b"x")
+            return status
+
+    exp, runner = experiment(tmp_path), WritesEncoders()
+    run(exp, ["memonav", "vgm"], ["test_1goal_hard"], runner)
+    first, second = (c for c in runner.commands if c[2] == "memonav_jax.train")
+    assert not any(c.startswith("run.encoders_from=") for c in first)
+    assert f"run.encoders_from={exp.run_dir('memonav')}" in second
+    assert json.loads((exp.run_dir("vgm") / "done.json").read_text())["recipe_overrides"] == ["bc.updates=3"]
+
+    alone = compare.Experiment(config=exp.config, out=tmp_path / "alone", overrides=exp.overrides,
+                               share_encoders=False)
+    runner = WritesEncoders()
+    run(alone, ["memonav", "vgm"], ["test_1goal_hard"], runner)
+    assert not any(c.startswith("run.encoders_from=") for command in runner.commands for c in command)
 
 
 def test_a_failed_training_stops_with_its_status_and_writes_no_result(tmp_path, capsys):

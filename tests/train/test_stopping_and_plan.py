@@ -79,7 +79,7 @@ def test_run_finished_reads_the_latest_checkpoint(tmp_path, stage, completed, ex
     from memonav_jax import configlib
     from memonav_jax.checkpoint import Checkpointer
     from memonav_jax.config import load_config
-    from memonav_jax.train.job import run_finished
+    from memonav_jax.checkpoint import run_finished
 
     cfg = load_config("configs/quick.yaml", ["run.stages=[bc, ppo]"])
     meta = {"stage": stage, "stage_update": 3, "completed": completed, "config": configlib.to_dict(cfg)}

@@ -1,0 +1,91 @@
+"""Pretrained encoders shared between runs: F_loc after the `pretrain` stage and F_vis after
+`vis_pretrain`, written at BC's start as `encoders.msgpack` (+ `encoders.json`: the config that
+made them and vis_pretrain's scores).
+
+Neither pretraining reads the memory or the policy: F_vis starts from the same initialisation in
+every variant and F_loc is its own network, so runs whose configs differ only in `MODEL_KEYS`
+pretrain identical encoders.  `run.encoders_from` lets such a run load them instead of computing
+them again (tools/compare.py does this for every model after the first).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+from flax import serialization
+
+from memonav_jax import configlib
+from memonav_jax.checkpoint import CheckpointError
+
+TREE_FILE, META_FILE = "encoders.msgpack", "encoders.json"
+# the keys compare.py varies between models; none of them reaches either pretraining
+MODEL_KEYS = frozenset({"agent.variant", "agent.graph", "agent.ltm", "agent.forgetting", "agent.goal_match"})
+VISUAL = "visual_encoder"
+
+
+def encoder_tree(variables: dict, loc_variables: dict) -> dict:
+    """{"loc_variables", "visual_encoder": {collection: F_vis's part of it}} of the policy variables."""
+    return {"loc_variables": loc_variables,
+            VISUAL: {name: tree[VISUAL] for name, tree in variables.items() if VISUAL in tree}}
+
+
+def with_encoders(variables: dict, tree: dict) -> dict:
+    """The policy variables with F_vis's parts replaced by those of `tree`."""
+    return {name: ({**coll, VISUAL: tree[VISUAL][name]} if name in tree[VISUAL] else coll)
+            for name, coll in variables.items()}
+
+
+def save(run_dir: str | Path, config: dict, variables: dict, loc_variables: dict, metrics: dict) -> None:
+    """Writes the run's encoders and the config (nested dict) that made them, atomically."""
+    run_dir = Path(run_dir)
+    data = serialization.to_bytes(jax.device_get(encoder_tree(variables, loc_variables)))
+    meta = json.dumps({"config": config, "metrics": {k: float(v) for k, v in metrics.items()}}, indent=1)
+    for name, content in ((TREE_FILE, data), (META_FILE, meta.encode())):
+        partial = run_dir / (name + ".partial")
+        partial.write_bytes(content)
+        os.replace(partial, run_dir / name)
+
+
+def require(source: str | Path) -> Path:
+    """`source` as a Path if it holds encoders; CheckpointError otherwise (checked before a job builds anything)."""
+    source = Path(source)
+    if not (source / META_FILE).is_file() or not (source / TREE_FILE).is_file():
+        raise CheckpointError(f"run.encoders_from: {source} holds no {TREE_FILE} (a run writes it when its BC "
+                              "starts, after its pretraining); give the directory of such a run, or drop the key")
+    return source
+
+
+def load(source: str | Path, config: dict, ignored: frozenset[str], variables: dict,
+         loc_variables: dict) -> tuple[dict, dict, dict]:
+    """(policy variables with the source's F_vis, the source's F_loc variables, vis_pretrain's scores).
+
+    `config`: this run's config as a nested dict; the source's may differ from it only in
+    `MODEL_KEYS` and `ignored`.  `variables` / `loc_variables`: this run's fresh variables (the
+    structure and shapes the source's must have).  Raises CheckpointError saying what is missing or different."""
+    source = require(source)
+    meta_path, tree_path = source / META_FILE, source / TREE_FILE
+    try:
+        meta = json.loads(meta_path.read_text())
+        differing = sorted(configlib.changed_keys(meta["config"], config) - MODEL_KEYS - ignored)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"run.encoders_from: {meta_path} is unreadable ({exc}); delete that run's "
+                              f"{TREE_FILE} and {META_FILE} and pretrain again") from exc
+    if differing:
+        shown = ", ".join(differing[:8]) + (f" and {len(differing) - 8} more" if len(differing) > 8 else "")
+        raise CheckpointError(f"run.encoders_from: {source} pretrained its encoders with another config ({shown} "
+                              f"differ; only {', '.join(sorted(MODEL_KEYS))} may): its encoders are not the ones "
+                              "this run would pretrain")
+    like = jax.device_get(encoder_tree(variables, loc_variables))
+    try:
+        tree = serialization.from_bytes(like, tree_path.read_bytes())
+    except Exception as exc:  # msgpack / structure errors have no common base class
+        raise CheckpointError(f"run.encoders_from: {tree_path} cannot be read into this run's encoders "
+                              f"({type(exc).__name__}: {exc}); it is corrupted or from another model size") from exc
+    shapes = jax.tree_util.tree_map(np.shape, like), jax.tree_util.tree_map(np.shape, tree)
+    if shapes[0] != shapes[1]:
+        raise CheckpointError(f"run.encoders_from: the encoders in {tree_path} have other shapes than this run's")
+    return with_encoders(variables, tree), tree["loc_variables"], meta["metrics"]
