@@ -106,9 +106,13 @@ def test_the_presets_name_only_real_fields():
 # ----------------------------------------------------------------------------- choices
 
 
+PATHS = {"run.encoders_from"}  # free text by nature: a directory, not a choice
+
+
 def test_every_string_choice_of_the_config_is_a_literal():
-    plain = [key for key, annotation in config_fields() if str in arms(annotation)]
+    plain = [key for key, annotation in config_fields() if str in arms(annotation) and key not in PATHS]
     assert plain == [], f"use typing.Literal for these choices: {plain}"
+    assert all(str in arms(annotation) for key, annotation in config_fields() if key in PATHS)
 
 
 def test_the_episode_kind_literal_lists_the_sampler_kinds():
