@@ -9,11 +9,13 @@ model) with the model's own agent settings (`MODELS`).  For each model, in `--ou
   runs/<model>/                 its training run (`python -m memonav_jax.train`); a run left
                                 unfinished is resumed, a finished one (runs/<model>/done.json) is kept;
   <model>__<dataset>.json       its evaluation on data/episodes/<dataset>.json (sampled actions,
-                                actuation noise, forgetting p = --forget), with the commit, the
+                                actuation noise, forgetting p = --forget for the models with
+                                the forgetting module, none for the others), with the commit, the
                                 env-step budget and the training wall clock; an existing file is
                                 not redone;
   table.md                      SR / SPL on 1-goal and PR / PPL on 2-, 3-, 4-goal with 95 %
-                                intervals, one row per model, from whatever JSON exists.
+                                intervals, one row per model, from whatever JSON exists and was
+                                made by this recipe (another recipe's rows are listed, not mixed in).
 Models can be run one at a time (`--models vgm`); the table gathers them all.  A training
 stopped by `run.time_limit_s` is resumed by the next call and evaluated once it ends; a run made
 by another recipe is refused.  Every model after the first starts from the first run's pretrained
@@ -49,6 +51,7 @@ DATASETS = ("test_1goal_hard", "test_2goal", "test_3goal", "test_4goal")
 TABLE_COLUMNS = (("1-goal", "test_1goal_hard", "sr", "spl"), ("2-goal", "test_2goal", "pr", "ppl"),
                  ("3-goal", "test_3goal", "pr", "ppl"), ("4-goal", "test_4goal", "pr", "ppl"))
 Runner = Callable[[list[str]], int]
+EVALUATION_KEYS = ("env.motion.noise", "agent.forget_fraction")  # set by each evaluation (--noise, --forget)
 ENCODERS_FILE = "encoders.msgpack"  # memonav_jax.train.encoders.TREE_FILE (not imported: that pulls in JAX)
 
 
@@ -92,7 +95,8 @@ class Experiment:
     def evaluate_command(self, model: str, dataset: str, out: Path) -> list[str]:
         limit = ["--limit", str(self.limit)] if self.limit else []
         return [sys.executable, "-m", "memonav_jax.evaluate", "--checkpoint", str(self.run_dir(model)),
-                "--episodes", str(self.episodes_dir / f"{dataset}.json"), "--noise", "--forget", str(self.forget),
+                "--episodes", str(self.episodes_dir / f"{dataset}.json"), "--noise",
+                "--forget", str(forget_fraction(self, model)),
                 *limit, "--out", str(out)]
 
 
@@ -149,6 +153,22 @@ def add_train_wall(run_dir: Path, seconds: float) -> float:
     return total
 
 
+def expected_config(exp: Experiment, model: str) -> dict:
+    """The config this experiment trains `model` with, as a nested dict."""
+    from memonav_jax import configlib
+    from memonav_jax.config import load_config
+
+    return configlib.to_dict(load_config(exp.config, [*exp.overrides, *MODELS[model]]))
+
+
+def differing_keys(found: dict, expected: dict) -> list[str]:
+    """Dotted config keys in which two nested config dicts differ, bookkeeping keys aside."""
+    from memonav_jax import configlib
+    from memonav_jax.config import BOOKKEEPING_KEYS
+
+    return sorted(configlib.changed_keys(found, expected) - BOOKKEEPING_KEYS)
+
+
 def recipe_differences(exp: Experiment, model: str) -> list[str]:
     """Config keys in which the existing run of `model` differs from what this experiment would
     train (bookkeeping keys such as run.time_limit_s aside); [] when there is no run yet."""
@@ -157,11 +177,31 @@ def recipe_differences(exp: Experiment, model: str) -> list[str]:
         return []
     from memonav_jax import configlib
     from memonav_jax.config import load_config
-    from memonav_jax.config import BOOKKEEPING_KEYS
 
-    expected = configlib.to_dict(load_config(exp.config, [*exp.overrides, *MODELS[model]]))
-    found = configlib.to_dict(load_config(str(saved)))
-    return sorted(configlib.changed_keys(found, expected) - BOOKKEEPING_KEYS)
+    return differing_keys(configlib.to_dict(load_config(str(saved))), expected_config(exp, model))
+
+
+def result_recipe_differences(exp: Experiment, model: str, result: dict) -> list[str]:
+    """Why a result JSON of `model` is not of this experiment's recipe: the config keys in which
+    the config it was evaluated with (read at today's code, so a new key takes its default)
+    differs from the one this experiment trains, bookkeeping keys and `EVALUATION_KEYS` aside;
+    [] when it is the same recipe."""
+    from memonav_jax import configlib
+    from memonav_jax.config import Config
+
+    if "config" not in result:
+        return ["no config recorded"]
+    try:
+        found = configlib.to_dict(configlib.from_dict(Config, result["config"]))
+    except configlib.ConfigError as exc:
+        return [f"its config does not load at this commit ({exc})"]
+    return [k for k in differing_keys(found, expected_config(exp, model)) if k not in EVALUATION_KEYS]
+
+
+def forget_fraction(exp: Experiment, model: str) -> float:
+    """The forgetting fraction `model` is tested with: `exp.forget` for a model with the forgetting
+    module, 0 for one without (VGM, CNN-LSTM, the no-forgetting ablation), as the paper tests them."""
+    return exp.forget if expected_config(exp, model)["agent"]["forgetting"] else 0.0
 
 
 def train(exp: Experiment, model: str, runner: Runner, finished: Callable[[Path], bool] = run_finished) -> dict | None:
@@ -220,22 +260,29 @@ def cell(summary: dict, key: str) -> str:
 
 
 def table(exp: Experiment, models: Sequence[str] = tuple(MODELS)) -> str:
-    """The markdown table (paper Table 1 layout) from every evaluation JSON in `exp.out`."""
+    """The markdown table (paper Table 1 layout) from every evaluation JSON in `exp.out` trained by
+    this experiment's recipe; results of another recipe are listed under the table, not mixed in."""
     head = "| model | env-steps | " + " | ".join(f"{name} {a.upper()} | {name} {b.upper()}"
                                                for name, _, a, b in TABLE_COLUMNS) + " |"
-    rows = [head, "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))]
+    rows, left_out = [head, "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))], []
     for model in models:
         found = {d: json.loads(exp.result_path(model, d).read_text())
                  for _, d, _, _ in TABLE_COLUMNS if exp.result_path(model, d).exists()}
         if not found:
             continue
-        steps = next(iter(found.values()))["training"]["env_steps"]
+        first = next(iter(found.values()))
+        training = first["training"]
+        differences = result_recipe_differences(exp, model, first)
+        if differences:
+            left_out.append(f"{model} (trained by another recipe: {', '.join(differences[:4])})")
+            continue
         cells = []
         for _, d, a, b in TABLE_COLUMNS:
             s = dataset_summary(found[d], d) if d in found else None
             cells += [cell(s, a), cell(s, b)] if s else ["—", "—"]
-        rows.append(f"| {model} | {steps / 1e6:.2f} M | " + " | ".join(cells) + " |")
-    return "\n".join(rows) + "\n"
+        rows.append(f"| {model} | {training['env_steps'] / 1e6:.2f} M | " + " | ".join(cells) + " |")
+    note = ["", "Left out: " + "; ".join(left_out) + "."] if left_out else []
+    return "\n".join(rows + note) + "\n"
 
 
 def run(exp: Experiment, models: Sequence[str], datasets: Sequence[str], runner: Runner = subprocess_runner,

@@ -41,8 +41,13 @@ class FakeRunner:
             return self.train_status
         dataset = Path(command[command.index("--episodes") + 1]).stem
         out = Path(command[command.index("--out") + 1])
-        value = 0.5 if "vgm" in command[command.index("--checkpoint") + 1] else 0.7
-        out.write_text(json.dumps({"datasets": {dataset: {"summary": fake_summary(value)}}}))
+        run_dir = Path(command[command.index("--checkpoint") + 1])
+        forget = float(command[command.index("--forget") + 1])
+        evaluated = ["env.motion.noise=true", f"agent.forgetting={str(forget > 0).lower()}"]
+        evaluated += [f"agent.forget_fraction={forget}"] if forget > 0 else []
+        config = configlib.to_dict(load_config(str(run_dir / "config.yaml"), evaluated))
+        value = 0.5 if "vgm" in str(run_dir) else 0.7
+        out.write_text(json.dumps({"config": config, "datasets": {dataset: {"summary": fake_summary(value)}}}))
         return 0
 
     def kinds(self) -> list[str]:
@@ -164,6 +169,37 @@ def test_table_has_one_row_per_model_with_intervals(tmp_path):
     assert len(lines) == 4 and lines[2].startswith("| memonav |") and lines[3].startswith("| vgm |")
     assert "70.0 [69.0, 71.0]" in lines[2] and "50.0 [49.0, 51.0]" in lines[3]
     assert lines[2].count("—") == 4  # 2- and 3-goal not evaluated
+
+
+def test_the_table_leaves_out_results_of_another_recipe(tmp_path):
+    exp = experiment(tmp_path)
+    run(exp, ["memonav", "vgm"], ["test_1goal_hard"], FakeRunner())
+    path = exp.result_path("vgm", "test_1goal_hard")
+    result = json.loads(path.read_text())
+    result["config"]["bc"]["updates"] = 4
+    path.write_text(json.dumps(result))
+    text = compare.table(exp)
+    assert "| memonav |" in text and "| vgm |" not in text
+    assert "Left out: vgm (trained by another recipe: bc.updates)." in text
+
+
+def test_models_without_the_forgetting_module_are_tested_without_forgetting(tmp_path):
+    exp = experiment(tmp_path)
+    forget = {m: exp.evaluate_command(m, "test_2goal", tmp_path / "x.json") for m in compare.MODELS}
+    forget = {m: c[c.index("--forget") + 1] for m, c in forget.items()}
+    assert forget == {"memonav": "0.2", "vgm": "0.0", "cnnlstm": "0.0", "memonav_no_forgetting": "0.0",
+                      "memonav_no_ltm": "0.2", "memonav_gcn": "0.2", "memonav_goal_match": "0.2"}
+
+
+def test_a_setting_moved_from_an_override_into_the_config_file_is_the_same_recipe(tmp_path):
+    exp = experiment(tmp_path)
+    run(exp, ["memonav"], ["test_1goal_hard"], FakeRunner())
+    folded = tmp_path / "folded.yaml"
+    folded.write_text(f"base: {Path('configs/quick.yaml').resolve()}\nbc: {{updates: 3}}\n")
+    same = compare.Experiment(config=str(folded), out=exp.out)
+    assert "| memonav |" in compare.table(same) and "Left out" not in compare.table(same)
+    moved = compare.Experiment(config="configs/quick.yaml", out=exp.out)  # bc.updates back to quick's default
+    assert "Left out: memonav (trained by another recipe: bc.updates)." in compare.table(moved)
 
 
 @pytest.mark.parametrize("argv, message", [
