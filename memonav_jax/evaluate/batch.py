@@ -4,7 +4,8 @@ Each env starts on its own episode (`NavEnv.reset_to`), auto-reset is off, and t
 of each env latches that episode's measures; the whole episode loop is one `lax.scan` of
 `max_steps` steps.  Datasets larger than `chunk` episodes run chunk by chunk.  The metrics come
 from `metrics.episode_metrics` of the latched goals, path length and steps; the STOP diagnostics
-(`metrics.tally_stops`) are summed in the scan carry and summarised by `stop_summary`.
+(`metrics.tally_stops`) and the action counts (`behaviour.tally_actions`) are summed in the scan
+carry and summarised by `stop_summary` and `behaviour.action_summary`.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from flax import struct
 from memonav_jax.acting.actor import Actor, RolloutCarry
 from memonav_jax.agent import memory as graph_memory
 from memonav_jax.agent import policy
+from memonav_jax.evaluate import behaviour
 from memonav_jax.env import metrics
 from memonav_jax.env.navenv import STOP, EnvParams
 
@@ -35,6 +37,7 @@ class EpisodeResult:
       them by `metrics.episode_metrics`).  nodes / forgotten: memory node counts at the end.
     stops: `metrics.StopTally` of the episode's steps.  ended_by_stop: (E,) bool, the episode ended
       by a STOP; stop_distance: (E,) geodesic metres to the current goal at that STOP (0 otherwise).
+    actions: `behaviour.ActionTally` of the episode's steps.
     """
 
     measures: dict
@@ -44,6 +47,7 @@ class EpisodeResult:
     stops: metrics.StopTally
     ended_by_stop: jnp.ndarray
     stop_distance: jnp.ndarray
+    actions: behaviour.ActionTally
 
 
 def episode_keys(key, episode_ids):
@@ -77,7 +81,7 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
     record = EpisodeResult(
         measures={k: jnp.zeros(num, env_state.info[k].dtype) for k in LATCHED}, nodes=zeros, forgotten=zeros,
         done=jnp.zeros(num, bool), stops=metrics.empty_stop_tally(num), ended_by_stop=jnp.zeros(num, bool),
-        stop_distance=jnp.zeros(num, jnp.float32),
+        stop_distance=jnp.zeros(num, jnp.float32), actions=behaviour.empty_action_tally(num),
     )
     table = actor.goal_table(variables, env_params, env.config.max_steps, num)
 
@@ -102,6 +106,8 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
                                       env.config.success_distance, running),
             ended_by_stop=rec.ended_by_stop | (first & stopped),
             stop_distance=jnp.where(first & stopped, distance, rec.stop_distance),
+            actions=behaviour.tally_actions(rec.actions, action, c.env_state.episode.pose[:, :2],
+                                            nxt.episode.pose[:, :2], env.config.motion.forward_m, running),
         )
         return (RolloutCarry(nxt, agent_state), rec), None
 
@@ -114,8 +120,8 @@ def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams,
     """Runs every episode of `env_params.pool`; returns numpy per-episode arrays (leading axis P).
 
     Keys: the `RESULT_NAMES` (metrics of `metrics.episode_metrics`), nodes, forgotten,
-    ended_by_stop, stop_distance and "stop_" + each `STOP_FIELDS` of the episode's `StopTally`
-    (see `stop_summary`).
+    ended_by_stop, stop_distance, "stop_" + each `STOP_FIELDS` of the episode's `StopTally`
+    (see `stop_summary`), action_counts (P, 4) and blocked_forwards (P,) (`behaviour.ActionTally`).
 
     Episodes run `chunk` at a time (the last chunk is padded with repeats of its last episode, so
     one compilation serves every chunk).  With a `data` mesh the chunk's envs are sharded over
@@ -151,6 +157,7 @@ def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams,
     out.update(nodes=cat(lambda p: p.nodes), forgotten=cat(lambda p: p.forgotten),
                ended_by_stop=cat(lambda p: p.ended_by_stop), stop_distance=cat(lambda p: p.stop_distance))
     out.update({f"stop_{name}": cat(lambda p: getattr(p.stops, name)) for name in STOP_FIELDS})
+    out.update(action_counts=cat(lambda p: p.actions.counts), blocked_forwards=cat(lambda p: p.actions.blocked))
     return out
 
 

@@ -4,8 +4,10 @@ Evaluates every episode of each dataset in parallel (chunked), the episode loop 
 writes per-dataset metrics (SR, SPL, PR, PPL and the reference code's PPL, with 95 % confidence
 intervals, mean steps, nodes and forgotten nodes; the STOP diagnostics "stop/..." of
 `evaluate.batch.stop_summary`: STOP precision and recall, P(STOP) by distance to the goal, the
-distance at which episodes stop) plus per-episode records; prints two markdown tables (navigation
-metrics, STOP diagnostics; one row per dataset).  The JSON also holds the evaluated config (the
+distance at which episodes stop; the behaviour "actions/..." and "end/..." of `evaluate.behaviour`:
+the share of each action, the forward steps that did not move the agent, how episodes ended) plus
+per-episode records; prints three markdown tables (navigation metrics, STOP diagnostics, behaviour;
+one row per dataset).  The JSON also holds the evaluated config (the
 checkpoint's, with the evaluation's overrides) and the code's commit.  The same --seed gives the
 same numbers.
 """
@@ -71,6 +73,7 @@ def evaluate_dataset(actor, variables, loc_variables, path: str, seed: int, chun
                      greedy: bool, limit: int | None = None, mesh=None) -> tuple[dict, list[dict]]:
     """(summary, per-episode records) of one dataset file (its first `limit` episodes if given)."""
     from memonav_jax import world
+    from memonav_jax.evaluate import behaviour
     from memonav_jax.evaluate.batch import evaluate_pool, stop_summary
 
     actor = world.dataset_actor(actor, path)  # the file's scenes, whatever the training config's
@@ -87,10 +90,14 @@ def evaluate_dataset(actor, variables, loc_variables, path: str, seed: int, chun
     summary["nodes"] = float(res["nodes"].mean())
     summary["forgotten_nodes"] = float(res["forgotten"].mean())
     summary.update(stop_summary(res))
+    reasons = behaviour.end_reasons(res["ended_by_stop"], res["steps"], actor.env.config.max_steps)
+    summary.update(behaviour.action_summary(res["action_counts"], res["blocked_forwards"], reasons))
     per_episode = [{"episode_id": str(e.episode_id), "scene_id": int(e.scene_id),
                     **{k: float(res[k][i]) for k in ("success", "spl", "progress", "ppl", "reference_ppl",
                                                       "path_length", "steps", "nodes", "forgotten")},
-                    "stop_distance": float(res["stop_distance"][i]) if res["ended_by_stop"][i] else None}
+                    "stop_distance": float(res["stop_distance"][i]) if res["ended_by_stop"][i] else None,
+                    "actions": {name: int(res["action_counts"][i, a]) for a, name in behaviour.ACTION_NAMES.items()},
+                    "blocked_forwards": int(res["blocked_forwards"][i]), "ended_by": str(reasons[i])}
                    for i, e in enumerate(eps)]
     return summary, per_episode
 
@@ -118,7 +125,10 @@ def main(argv=None) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1))
     summaries = {name: r["summary"] for name, r in results.items()}
-    print(metrics.markdown_table(summaries) + "\n\n" + metrics.stop_markdown_table(summaries))
+    from memonav_jax.evaluate.behaviour import behaviour_markdown_table
+
+    print(metrics.markdown_table(summaries) + "\n\n" + metrics.stop_markdown_table(summaries) + "\n\n"
+          + behaviour_markdown_table(summaries))
     return 0
 
 

@@ -11,7 +11,8 @@ import pytest
 from memonav_jax import world
 from memonav_jax.acting.actor import Actor
 from memonav_jax.env import metrics
-from memonav_jax.evaluate import batch
+from memonav_jax.env.navenv import STOP
+from memonav_jax.evaluate import batch, behaviour
 from memonav_jax.train import job
 from tests.eval.test_trajectory import with_stop_bias
 from tests.helpers import tiny_config
@@ -65,6 +66,11 @@ def test_always_stop_diagnostics_by_hand(setup):
     assert out["stop/stops"] == EPISODES and out["stop/distance_mean"] == pytest.approx(d0.mean(), rel=1e-5)
     for q in metrics.STOP_PERCENTILES:
         assert out[f"stop/distance_p{q}"] == pytest.approx(np.percentile(d0, q), rel=1e-5)
+    expected_counts = np.zeros((EPISODES, 4), int)
+    expected_counts[:, STOP] = 1
+    np.testing.assert_array_equal(res["action_counts"], expected_counts)
+    assert res["blocked_forwards"].tolist() == [0] * EPISODES
+    assert behaviour.end_reasons(res["ended_by_stop"], res["steps"], 8).tolist() == ["stop"] * EPISODES
 
 
 def test_never_stop_diagnostics(setup):
@@ -76,5 +82,9 @@ def test_never_stop_diagnostics(setup):
     assert sum(out[f"stop/steps_{b}"] for b in metrics.DISTANCE_BUCKETS) == res["steps"].sum()
     assert all(out[f"stop/p_stop_{b}"] in (None, pytest.approx(0.0, abs=1e-9)) for b in metrics.DISTANCE_BUCKETS)
     assert out["stop/recall"] == (None if out["stop/near"] == 0 else 0.0)
+    # every step is counted once; an episode that never stops runs into the 8-step limit
+    np.testing.assert_array_equal(res["action_counts"].sum(axis=1), res["steps"])
+    assert (res["action_counts"][:, STOP] == 0).all() and (res["blocked_forwards"] <= res["action_counts"][:, 1]).all()
+    assert behaviour.end_reasons(res["ended_by_stop"], res["steps"], 8).tolist() == ["step_limit"] * EPISODES
     table = metrics.stop_markdown_table({"walk": out})
     assert table.splitlines()[-1].startswith("| walk | – | ")

@@ -1,0 +1,81 @@
+"""How an evaluated agent spends its steps: the share of each action, the forward steps that did
+not move it (into a wall or a box), and how its episodes ended (STOP, the step limit, stuck).
+
+`tally_actions` adds one step of E episodes inside the evaluation's scan; `action_summary` and
+`end_reasons` turn the per-episode sums into the evaluation JSON's numbers.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from memonav_jax.env.navenv import FORWARD, LEFT, RIGHT, STOP
+
+ACTION_NAMES = {STOP: "stop", FORWARD: "forward", LEFT: "left", RIGHT: "right"}
+BLOCKED_SHARE = 0.5  # a forward step that moves the agent less than this share of forward_m is blocked
+END_REASONS = ("stop", "step_limit", "stuck")
+
+
+@struct.dataclass
+class ActionTally:
+    """Per-episode action sums over the steps of a running episode (leading axis E).
+
+    counts: (E, 4) int32, steps per action (column = action id, names in `ACTION_NAMES`).
+    blocked: (E,) int32, FORWARD steps that moved the agent less than `BLOCKED_SHARE` × forward_m.
+    """
+
+    counts: jnp.ndarray
+    blocked: jnp.ndarray
+
+
+def empty_action_tally(num_episodes: int) -> ActionTally:
+    """Zero sums for `num_episodes` episodes (a scan carry)."""
+    return ActionTally(jnp.zeros((num_episodes, len(ACTION_NAMES)), jnp.int32), jnp.zeros(num_episodes, jnp.int32))
+
+
+def tally_actions(tally: ActionTally, action, position, next_position, forward_m: float, valid) -> ActionTally:
+    """Adds one step: action (E,) int, the agent's (E, 2) position before and after the step
+    (metres), the nominal forward step `forward_m`, and (E,) bool `valid` (running episodes)."""
+    chosen = (action[:, None] == jnp.arange(len(ACTION_NAMES))) & valid[:, None]
+    moved = jnp.linalg.norm(next_position - position, axis=-1)
+    blocked = (action == FORWARD) & (moved < BLOCKED_SHARE * forward_m) & valid
+    return ActionTally(tally.counts + chosen, tally.blocked + blocked)
+
+
+def end_reasons(ended_by_stop, steps, max_steps: int) -> np.ndarray:
+    """(E,) str, how each episode ended: "stop" (its last goal's STOP), "step_limit" (`max_steps`
+    steps), else "stuck" (no geodesic progress for env.stuck_steps steps).  ended_by_stop (E,) bool,
+    steps (E,) int."""
+    ended_by_stop, steps = np.asarray(ended_by_stop, bool), np.asarray(steps)
+    return np.where(ended_by_stop, "stop", np.where(steps >= max_steps, "step_limit", "stuck"))
+
+
+def action_summary(counts, blocked, reasons) -> dict:
+    """Scalars over E episodes: actions/<name>_share (share of all steps taking that action),
+    actions/blocked_forward_share (share of FORWARD steps that were blocked; None without
+    any), and end/<reason> (episodes ended that way, `END_REASONS`).  counts (E, 4), blocked (E,),
+    reasons (E,) str from `end_reasons`."""
+    counts, blocked, reasons = np.asarray(counts), np.asarray(blocked), np.asarray(reasons)
+    totals = counts.sum(axis=0)
+    steps = max(int(totals.sum()), 1)
+    out = {f"actions/{name}_share": float(totals[index]) / steps for index, name in ACTION_NAMES.items()}
+    forwards = int(totals[FORWARD])
+    out["actions/blocked_forward_share"] = float(blocked.sum()) / forwards if forwards else None
+    out.update({f"end/{reason}": int(np.sum(reasons == reason)) for reason in END_REASONS})
+    return out
+
+
+def behaviour_markdown_table(rows: dict, digits: int = 2) -> str:
+    """A Markdown table: one row per dataset (name → dict with the `action_summary` keys)."""
+    names = [ACTION_NAMES[i] for i in sorted(ACTION_NAMES)]
+    header = ["Dataset", "share of steps " + " / ".join(n if n != "stop" else "STOP" for n in names),
+              "forwards blocked", "ended by STOP / step limit / stuck"]
+    number = lambda value: "–" if value is None else f"{float(value):.{digits}f}"
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for name, summary in rows.items():
+        shares = " / ".join(number(summary[f"actions/{n}_share"]) for n in names)
+        ends = " / ".join(str(summary[f"end/{reason}"]) for reason in END_REASONS)
+        lines.append(f"| {name} | {shares} | {number(summary['actions/blocked_forward_share'])} | {ends} |")
+    return "\n".join(lines)
