@@ -2,7 +2,8 @@
 not move it (into a wall or a box), and how its episodes ended (STOP, the step limit, stuck).
 
 `tally_actions` adds one step of E episodes inside the evaluation's scan; `action_summary` and
-`end_reasons` turn the per-episode sums into the evaluation JSON's numbers.
+`end_reasons` turn the per-episode sums into the evaluation JSON's numbers;
+`segment_action_metrics` gives the same shares of a DAgger or PPO segment for the training log.
 """
 
 from __future__ import annotations
@@ -42,6 +43,20 @@ def tally_actions(tally: ActionTally, action, position, next_position, forward_m
     moved = jnp.linalg.norm(next_position - position, axis=-1)
     blocked = (action == FORWARD) & (moved < BLOCKED_SHARE * forward_m) & valid
     return ActionTally(tally.counts + chosen, tally.blocked + blocked)
+
+
+def segment_action_metrics(action, pose, done, forward_m: float) -> dict:
+    """The shares of a training segment (T, B): actions/<name>_share over every step, and
+    actions/blocked_forward_share over the FORWARD steps whose next pose is in the segment (not the
+    last step, nor one that ends its episode).  action (T, B) int, pose (T, B, 3), done (T, B) bool
+    (the step ended its episode).  Jittable; 0 where a share has no steps."""
+    chosen = action[..., None] == jnp.arange(len(ACTION_NAMES))
+    out = {f"actions/{name}_share": chosen[..., index].mean() for index, name in ACTION_NAMES.items()}
+    moved = jnp.linalg.norm(pose[1:, :, :2] - pose[:-1, :, :2], axis=-1)
+    forward = (action[:-1] == FORWARD) & ~done[:-1]
+    blocked = forward & (moved < BLOCKED_SHARE * forward_m)
+    out["actions/blocked_forward_share"] = blocked.sum() / jnp.maximum(forward.sum(), 1)
+    return out
 
 
 def end_reasons(ended_by_stop, steps, max_steps: int) -> np.ndarray:

@@ -69,5 +69,6 @@ def dagger_update(actor: Actor, cfg: DAggerConfig, env_params: EnvParams, state:
     metrics["dagger/beta"] = beta
     metrics["dagger/wrong_stops"] = segment.wrong_stop.sum().astype(jnp.float32)
     metrics["dagger/expert_executed"] = (rec.action == segment.expert_action).mean()
-    metrics.update({k.replace("train/", "dagger/"): v for k, v in episode_metrics(stats, rec).items()})
+    episodes = episode_metrics(stats, rec, actor.env.config.motion.forward_m)
+    metrics.update({k.replace("train/", "dagger/"): v for k, v in episodes.items()})
     return state.replace(update=state.update + 1, key=key), actor.shard(carry), metrics

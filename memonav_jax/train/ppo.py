@@ -18,6 +18,7 @@ from memonav_jax.acting.actor import Actor, RolloutCarry
 from memonav_jax.config import PPOConfig
 from memonav_jax.env.geodesic import STOP
 from memonav_jax.env.navenv import EnvParams
+from memonav_jax.evaluate import behaviour
 from memonav_jax.train import bc, losses
 from memonav_jax.train.state import TrainState, apply_gradients, clipped_adam
 
@@ -94,16 +95,19 @@ def ppo_update(actor: Actor, cfg: PPOConfig, env_params: EnvParams, state: Train
 
     state, parts = jax.lax.scan(epoch, state, jax.random.split(k_epochs, cfg.epochs))
     metrics = {f"train/{k}": v.mean() for k, v in parts.items()}
-    metrics.update(episode_metrics(stats, records))
+    metrics.update(episode_metrics(stats, records, actor.env.config.motion.forward_m))
     metrics["train/value_warmup"] = warmup.astype(jnp.float32)
     metrics["train/expert_weight"] = expert_weight
     return state.replace(update=state.update + 1, key=key), actor.shard(carry), metrics
 
 
-def episode_metrics(stats, records) -> dict:
-    """Slash-namespaced means over the episodes that ended in the segment."""
+def episode_metrics(stats, records, forward_m: float) -> dict:
+    """Slash-namespaced means over the episodes that ended in the segment, and the segment's action
+    shares (`behaviour.segment_action_metrics`; `forward_m` the nominal forward step)."""
     n = jnp.maximum(stats.count, 1.0)
+    shares = behaviour.segment_action_metrics(records.action, records.pose, records.done, forward_m)
     return {
+        **{f"train/{k}": v for k, v in shares.items()},
         "train/episodes": stats.count,
         "train/success": stats.success / n,
         "train/spl": stats.spl / n,

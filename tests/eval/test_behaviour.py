@@ -42,3 +42,14 @@ def test_no_forward_step_gives_no_blocked_share():
     out = behaviour.action_summary(np.array([[2, 0, 1, 0]]), np.array([0]), np.array(["stop"]))
     assert out["actions/blocked_forward_share"] is None
     assert "| x | 0.67 / 0.00 / 0.33 / 0.00 | – | 1 / 0 / 0 |" in behaviour.behaviour_markdown_table({"x": out})
+
+
+def test_segment_shares_skip_the_step_that_ends_an_episode_and_the_last():
+    # one env, 4 steps: forward (moved 0.25), forward into a wall (moved 0), forward that ends the
+    # episode (the next pose is the new episode's start), and a last forward without a next pose
+    action = jnp.array([[FORWARD], [FORWARD], [FORWARD], [FORWARD]])
+    pose = jnp.array([[[0.0, 0.0, 0.0]], [[0.25, 0.0, 0.0]], [[0.25, 0.0, 0.0]], [[5.0, 5.0, 0.0]]])
+    done = jnp.array([[False], [False], [True], [False]])
+    out = behaviour.segment_action_metrics(action, pose, done, 0.25)
+    assert float(out["actions/forward_share"]) == 1.0 and float(out["actions/stop_share"]) == 0.0
+    assert float(out["actions/blocked_forward_share"]) == pytest.approx(1 / 2)
