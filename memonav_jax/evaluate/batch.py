@@ -106,7 +106,7 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
                                       env.config.success_distance, running),
             ended_by_stop=rec.ended_by_stop | (first & stopped),
             stop_distance=jnp.where(first & stopped, distance, rec.stop_distance),
-            actions=behaviour.tally_actions(rec.actions, action, c.env_state.episode.pose[:, :2],
+            actions=behaviour.tally_actions(rec.actions, action, c.agent_state.prev_action, c.env_state.episode.pose[:, :2],
                                             nxt.episode.pose[:, :2], env.config.motion.forward_m, running),
         )
         return (RolloutCarry(nxt, agent_state), rec), None
@@ -121,7 +121,7 @@ def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams,
 
     Keys: the `RESULT_NAMES` (metrics of `metrics.episode_metrics`), nodes, forgotten,
     ended_by_stop, stop_distance, "stop_" + each `STOP_FIELDS` of the episode's `StopTally`
-    (see `stop_summary`), action_counts (P, 4) and blocked_forwards (P,) (`behaviour.ActionTally`).
+    (see `stop_summary`), action_counts (P, 4), blocked_forwards (P,) and turn_reversals (P,) (`behaviour.ActionTally`).
 
     Episodes run `chunk` at a time (the last chunk is padded with repeats of its last episode, so
     one compilation serves every chunk).  With a `data` mesh the chunk's envs are sharded over
@@ -157,7 +157,8 @@ def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams,
     out.update(nodes=cat(lambda p: p.nodes), forgotten=cat(lambda p: p.forgotten),
                ended_by_stop=cat(lambda p: p.ended_by_stop), stop_distance=cat(lambda p: p.stop_distance))
     out.update({f"stop_{name}": cat(lambda p: getattr(p.stops, name)) for name in STOP_FIELDS})
-    out.update(action_counts=cat(lambda p: p.actions.counts), blocked_forwards=cat(lambda p: p.actions.blocked))
+    out.update(action_counts=cat(lambda p: p.actions.counts), blocked_forwards=cat(lambda p: p.actions.blocked),
+               turn_reversals=cat(lambda p: p.actions.reversals))
     return out
 
 

@@ -5,7 +5,8 @@ writes per-dataset metrics (SR, SPL, PR, PPL and the reference code's PPL, with 
 intervals, mean steps, nodes and forgotten nodes; the STOP diagnostics "stop/..." of
 `evaluate.batch.stop_summary`: STOP precision and recall, P(STOP) by distance to the goal, the
 distance at which episodes stop; the behaviour "actions/..." and "end/..." of `evaluate.behaviour`:
-the share of each action, the forward steps that did not move the agent, how episodes ended) plus
+the share of each action, the forward steps that did not move the agent, the turns that undo
+the turn before them, how episodes ended) plus
 per-episode records; prints three markdown tables (navigation metrics, STOP diagnostics, behaviour;
 one row per dataset).  The JSON also holds the evaluated config (the
 checkpoint's, with the evaluation's overrides) and the code's commit.  The same --seed gives the
@@ -91,13 +92,15 @@ def evaluate_dataset(actor, variables, loc_variables, path: str, seed: int, chun
     summary["forgotten_nodes"] = float(res["forgotten"].mean())
     summary.update(stop_summary(res))
     reasons = behaviour.end_reasons(res["ended_by_stop"], res["steps"], actor.env.config.max_steps)
-    summary.update(behaviour.action_summary(res["action_counts"], res["blocked_forwards"], reasons))
+    summary.update(behaviour.action_summary(res["action_counts"], res["blocked_forwards"], res["turn_reversals"],
+                                            reasons))
     per_episode = [{"episode_id": str(e.episode_id), "scene_id": int(e.scene_id),
                     **{k: float(res[k][i]) for k in ("success", "spl", "progress", "ppl", "reference_ppl",
                                                       "path_length", "steps", "nodes", "forgotten")},
                     "stop_distance": float(res["stop_distance"][i]) if res["ended_by_stop"][i] else None,
                     "actions": {name: int(res["action_counts"][i, a]) for a, name in behaviour.ACTION_NAMES.items()},
-                    "blocked_forwards": int(res["blocked_forwards"][i]), "ended_by": str(reasons[i])}
+                    "blocked_forwards": int(res["blocked_forwards"][i]), "turn_reversals": int(res["turn_reversals"][i]),
+                    "ended_by": str(reasons[i])}
                    for i, e in enumerate(eps)]
     return summary, per_episode
 

@@ -69,7 +69,7 @@ def test_always_stop_diagnostics_by_hand(setup):
     expected_counts = np.zeros((EPISODES, 4), int)
     expected_counts[:, STOP] = 1
     np.testing.assert_array_equal(res["action_counts"], expected_counts)
-    assert res["blocked_forwards"].tolist() == [0] * EPISODES
+    assert res["blocked_forwards"].tolist() == [0] * EPISODES and res["turn_reversals"].tolist() == [0] * EPISODES
     assert behaviour.end_reasons(res["ended_by_stop"], res["steps"], 8).tolist() == ["stop"] * EPISODES
 
 
@@ -85,6 +85,7 @@ def test_never_stop_diagnostics(setup):
     # every step is counted once; an episode that never stops runs into the 8-step limit
     np.testing.assert_array_equal(res["action_counts"].sum(axis=1), res["steps"])
     assert (res["action_counts"][:, STOP] == 0).all() and (res["blocked_forwards"] <= res["action_counts"][:, 1]).all()
+    assert (res["turn_reversals"] <= res["action_counts"][:, 2:].sum(axis=1)).all()
     assert behaviour.end_reasons(res["ended_by_stop"], res["steps"], 8).tolist() == ["step_limit"] * EPISODES
     table = metrics.stop_markdown_table({"walk": out})
     assert table.splitlines()[-1].startswith("| walk | – | ")

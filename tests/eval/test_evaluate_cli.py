@@ -35,7 +35,7 @@ def test_evaluate_cli_writes_metrics_and_table_reproducibly(fake_run, tmp_path, 
     assert summary["stop/calls"] == 0 and summary["stop/precision"] is None and summary["stop/stops"] == 0
     assert sum(summary[f"stop/steps_{b}"] for b in ("lt_0.5m", "0.5_1m", "1_2m", "gt_2m")) == 2 * MAX_STEPS
     assert "STOP precision" in table and "| val_easy | – |" in table
-    assert summary["end/step_limit"] == 2 and summary["actions/stop_share"] == 0.0 and "forwards blocked" in table
+    assert summary["end/step_limit"] == 2 and summary["actions/stop_share"] == 0.0 and "turns reversed" in table
     episode = first["datasets"]["val_easy"]["episodes"][0]
     assert episode["ended_by"] == "step_limit" and sum(episode["actions"].values()) == MAX_STEPS
     assert first["datasets"] == second["datasets"]
