@@ -64,8 +64,12 @@ def step_keys(run_keys, k_net, t):
 
 
 def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, episode_ids, key,
-                 greedy: bool = False, forgetting: bool | None = None) -> EpisodeResult:
+                 greedy: bool = False, forgetting: bool | None = None, expert: bool = False) -> EpisodeResult:
     """Plays pool episodes `episode_ids` (E,) to the end (or max_steps). Returns `EpisodeResult` (E).
+
+    With `expert` the in-env shortest-path expert acts instead of the policy (its P(STOP) is 1 where
+    it stops, else 0; the memory stays empty): the reference for every measure, with the same
+    actuation noise.
 
     Each episode's randomness (actuation noise, sampled actions) comes from `key` folded with its
     pool index, so its result does not depend on which other episodes share its batch (the chunk
@@ -83,13 +87,19 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
         done=jnp.zeros(num, bool), stops=metrics.empty_stop_tally(num), ended_by_stop=jnp.zeros(num, bool),
         stop_distance=jnp.zeros(num, jnp.float32), actions=behaviour.empty_action_tally(num),
     )
-    table = actor.goal_table(variables, env_params, env.config.max_steps, num)
+    table = None if expert else actor.goal_table(variables, env_params, env.config.max_steps, num)
 
     def body(state, t):
         c, rec = state
         net_key, sample_keys = step_keys(run_keys, k_net, t)
-        action, _, _, _, out, agent_state = actor.act(variables, loc_variables, c, net_key, greedy=greedy,
-                                                      forgetting=forgetting, goal_table=table, sample_keys=sample_keys)
+        if expert:
+            action, agent_state = jax.vmap(env.expert_action, in_axes=(None, 0))(env_params, c.env_state), c.agent_state
+            stop_prob = (action == STOP).astype(jnp.float32)
+        else:
+            action, _, _, _, out, agent_state = actor.act(variables, loc_variables, c, net_key, greedy=greedy,
+                                                          forgetting=forgetting, goal_table=table,
+                                                          sample_keys=sample_keys)
+            stop_prob = jax.nn.softmax(out.logits, axis=-1)[:, STOP]
         nxt = jax.vmap(env.step, in_axes=(None, 0, 0, None))(env_params, c.env_state, action, False)
         running = ~rec.done
         first = nxt.done & running
@@ -102,21 +112,22 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
             nodes=latch(jax.vmap(graph_memory.num_nodes)(mem), rec.nodes),
             forgotten=latch(jax.vmap(graph_memory.num_forgotten)(mem), rec.forgotten),
             done=rec.done | nxt.done,
-            stops=metrics.tally_stops(rec.stops, jax.nn.softmax(out.logits, axis=-1)[:, STOP], stopped, distance,
-                                      env.config.success_distance, running),
+            stops=metrics.tally_stops(rec.stops, stop_prob, stopped, distance, env.config.success_distance, running),
             ended_by_stop=rec.ended_by_stop | (first & stopped),
             stop_distance=jnp.where(first & stopped, distance, rec.stop_distance),
-            actions=behaviour.tally_actions(rec.actions, action, c.agent_state.prev_action, c.env_state.episode.pose[:, :2],
-                                            nxt.episode.pose[:, :2], env.config.motion.forward_m, running),
+            actions=behaviour.tally_actions(rec.actions, action, c.agent_state.prev_action,
+                                            c.env_state.episode.pose[:, :2], nxt.episode.pose[:, :2],
+                                            env.config.motion.forward_m, running),
         )
-        return (RolloutCarry(nxt, agent_state), rec), None
+        return (RolloutCarry(nxt, agent_state.replace(prev_action=action)), rec), None
 
     (_, record), _ = jax.lax.scan(body, (carry, record), jnp.arange(env.config.max_steps))
     return record
 
 
 def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams, key, chunk: int = 1024,
-                  greedy: bool = False, forgetting: bool | None = None, progress=None, mesh=None) -> dict:
+                  greedy: bool = False, forgetting: bool | None = None, progress=None, mesh=None,
+                  expert: bool = False) -> dict:
     """Runs every episode of `env_params.pool`; returns numpy per-episode arrays (leading axis P).
 
     Keys: the `RESULT_NAMES` (metrics of `metrics.episode_metrics`), nodes, forgotten,
@@ -126,7 +137,8 @@ def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams,
     Episodes run `chunk` at a time (the last chunk is padded with repeats of its last episode, so
     one compilation serves every chunk).  With a `data` mesh the chunk's envs are sharded over
     its devices (`chunk` is rounded up to a multiple of the device count).  `progress`, if given,
-    is called with the number of episodes finished after each chunk.
+    is called with the number of episodes finished after each chunk.  `expert`: the in-env
+    expert acts instead of the policy (`run_episodes`).
     """
     from memonav_jax import parallel
 
@@ -135,14 +147,14 @@ def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams,
     chunk = -(-min(chunk, total) // devices) * devices
     if mesh is not None:
         variables, loc_variables, env_params = parallel.replicate((variables, loc_variables, env_params), mesh)
-    run = jax.jit(run_episodes, static_argnums=(0,), static_argnames=("greedy", "forgetting"))
+    run = jax.jit(run_episodes, static_argnums=(0,), static_argnames=("greedy", "forgetting", "expert"))
     parts = []
     for lo in range(0, total, chunk):
         count = min(chunk, total - lo)
         ids = np.minimum(np.arange(lo, lo + chunk), lo + count - 1).astype(np.int32)
         ids = jnp.asarray(ids) if mesh is None else parallel.shard_envs(ids, mesh)
         rec = run(actor, variables, loc_variables, env_params, ids, key,
-                  greedy=greedy, forgetting=forgetting)
+                  greedy=greedy, forgetting=forgetting, expert=expert)
         parts.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:count], jax.device_get(rec)))
         if progress is not None:
             progress(count)

@@ -10,7 +10,8 @@ the turn before them, how episodes ended) plus
 per-episode records; prints three markdown tables (navigation metrics, STOP diagnostics, behaviour;
 one row per dataset).  The JSON also holds the evaluated config (the
 checkpoint's, with the evaluation's overrides) and the code's commit.  The same --seed gives the
-same numbers.
+same numbers.  `--expert` plays the in-env shortest-path expert in the checkpoint's env instead of
+its policy: what a perfect planner scores under the same noise, and its action shares.
 """
 
 from __future__ import annotations
@@ -38,6 +39,9 @@ def parse_args(argv):
     p.add_argument("--episodes", required=True, nargs="+", help="episode dataset JSON file(s)")
     p.add_argument("--forget", type=float, help="forgetting fraction p (0 disables; default: the config's)")
     p.add_argument("--greedy", action="store_true", help="argmax actions (default: sampled, as the paper)")
+    p.add_argument("--expert", action="store_true",
+                   help="the in-env shortest-path expert acts instead of the checkpoint's policy (the checkpoint "
+                        "still gives the env): the reference for every measure, with the same actuation noise")
     p.add_argument("--noise", action="store_true", help="actuation noise on (the paper's protocol)")
     p.add_argument("--seed", type=int, default=1, help="evaluation seed (default 1, as the reference)")
     p.add_argument("--devices", type=int, default=0, help="devices to shard episodes over (0 = all visible)")
@@ -71,7 +75,7 @@ def dataset_name(path: str) -> str:
 
 
 def evaluate_dataset(actor, variables, loc_variables, path: str, seed: int, chunk: int,
-                     greedy: bool, limit: int | None = None, mesh=None) -> tuple[dict, list[dict]]:
+                     greedy: bool, limit: int | None = None, mesh=None, expert: bool = False) -> tuple[dict, list[dict]]:
     """(summary, per-episode records) of one dataset file (its first `limit` episodes if given)."""
     from memonav_jax import world
     from memonav_jax.evaluate import behaviour
@@ -81,7 +85,7 @@ def evaluate_dataset(actor, variables, loc_variables, path: str, seed: int, chun
     eps, params = world.dataset_params(actor.env, path, limit=limit)
     bar = tqdm(total=len(eps), desc=dataset_name(path), unit="ep")
     res = evaluate_pool(actor, variables, loc_variables, params, jax.random.PRNGKey(seed), chunk=chunk,
-                        greedy=greedy, progress=bar.update, mesh=mesh)
+                        greedy=greedy, progress=bar.update, mesh=mesh, expert=expert)
     bar.close()
     pool = jax.device_get(params.pool)
     batch = metrics.EpisodeBatch(num_goals=np.asarray(pool.num_goals), goals_reached=res["goals_reached"],
@@ -122,7 +126,8 @@ def main(argv=None) -> int:
         error_exit(xla_failure_message(failure, jax.default_backend(), f"lower --chunk (now {args.chunk})",
                                        "--chunk or --devices change the program and may avoid it"),
                    XLA_FAILURE_STATUS)
-    out = {"checkpoint": str(args.checkpoint), "commit": code_commit(), "seed": args.seed, "greedy": args.greedy,
+    out = {"checkpoint": str(args.checkpoint), "policy": "expert" if args.expert else "checkpoint",
+           "commit": code_commit(), "seed": args.seed, "greedy": args.greedy,
            "noise": args.noise, "forget": cfg.agent.forget_fraction if cfg.agent.forgetting else 0.0,
            "config": configlib.to_dict(cfg), "datasets": results}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -148,7 +153,7 @@ def evaluate_all(args):
     results = {}
     for path in args.episodes:
         summary, per_episode = evaluate_dataset(actor, variables, loc_variables, path, args.seed, args.chunk,
-                                                args.greedy, args.limit, mesh if mesh.size > 1 else None)
+                                                args.greedy, args.limit, mesh if mesh.size > 1 else None, args.expert)
         results[dataset_name(path)] = {"file": path, "summary": summary, "episodes": per_episode}
     return cfg, results
 

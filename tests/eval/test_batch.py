@@ -89,3 +89,16 @@ def test_never_stop_diagnostics(setup):
     assert behaviour.end_reasons(res["ended_by_stop"], res["steps"], 8).tolist() == ["step_limit"] * EPISODES
     table = metrics.stop_markdown_table({"walk": out})
     assert table.splitlines()[-1].startswith("| walk | – | ")
+
+
+def test_the_expert_reaches_every_easy_goal_and_stops_once(setup):
+    cfg = tiny_config("env.max_steps=60")
+    env = world.make_env(cfg)
+    actor = Actor(env, cfg.agent)
+    res = batch.evaluate_pool(actor, None, None, setup["params"], jax.random.PRNGKey(2), chunk=EPISODES,
+                              expert=True)
+    assert res["success"].tolist() == [1.0] * EPISODES and res["ended_by_stop"].all()
+    assert res["action_counts"][:, STOP].tolist() == [1] * EPISODES
+    out = batch.stop_summary(res)
+    assert out["stop/precision"] == 1.0 and out["stop/recall"] == 1.0
+    assert (res["nodes"] == 0).all()  # no policy ran, so no memory was built

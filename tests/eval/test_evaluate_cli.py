@@ -80,3 +80,15 @@ def test_an_xla_failure_is_one_clear_line(fake_run, tmp_path, capsys, monkeypatc
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1 and "ran out of memory" in err and "--chunk (now 512)" in err
     assert not out.exists()
+
+
+def test_evaluate_cli_plays_the_expert_when_asked(fake_run, tmp_path, capsys):
+    run, dataset = fake_run
+    out = tmp_path / "expert.json"
+    assert evaluate_main(["--checkpoint", str(run), "--episodes", str(dataset), "--expert", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["policy"] == "expert" and "turns reversed" in capsys.readouterr().out
+    summary = result["datasets"]["val_easy"]["summary"]
+    assert summary["nodes"] == 0.0 and summary["end/stop"] + summary["end/step_limit"] + summary["end/stuck"] == 2
+    stops = summary["actions/stop_share"] * sum(e["steps"] for e in result["datasets"]["val_easy"]["episodes"])
+    assert round(stops) == summary["end/stop"]  # 1-goal: the expert stops once, and that ends the episode
