@@ -56,6 +56,8 @@ def parse_args(argv):
         p.error(f"--limit must be positive, got {args.limit}")
     if args.chunk <= 0:
         p.error(f"--chunk must be positive, got {args.chunk}")
+    if args.expert and args.greedy:
+        p.error("--greedy chooses the policy's actions; with --expert no policy acts: drop one of the two")
     return args
 
 

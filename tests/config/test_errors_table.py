@@ -230,6 +230,8 @@ CASES = {
                                                                        capsys),
     "evaluate-limit-not-positive": lambda tmp_path, capsys: cli_error(evaluate_main(), EVALUATE + ["--limit", "0"],
                                                                       capsys),
+    "evaluate-expert-greedy": lambda tmp_path, capsys: cli_error(evaluate_main(), EVALUATE + ["--expert", "--greedy"],
+                                                                 capsys),
     "sweep-fraction-out-of-range": lambda tmp_path, capsys: cli_error(sweep_main(), SWEEP + ["--fractions", "1.0"],
                                                                       capsys),
     "sweep-limit-not-positive": lambda tmp_path, capsys: cli_error(sweep_main(), SWEEP + ["--limit", "0"], capsys),
