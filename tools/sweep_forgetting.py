@@ -4,8 +4,9 @@
         data/episodes/test_3goal.json --fractions 0 0.2 0.4 0.6 0.8 --out sweeps/memonav [--greedy] [--seed 1] \
         [--limit N] [key=value ...]
 
-Every dataset is evaluated at every p with `evaluation.evaluate_pool` (p = 0 switches forgetting
-off; p > 0 sets agent.forgetting=true, agent.forget_fraction=p), with the same seed at every p.
+Every dataset is evaluated at every p in the same batches (`evaluate.batch.evaluate_pool_at_fractions`:
+each env carries its own p; p = 0 forgets nothing, the same as forgetting off), with the same
+randomness for an episode at every p.  `--chunk` counts episode-fraction pairs.
 Writes into --out:
   sweep.json  per dataset and p: the `metrics.summarise` summary (SR, SPL, PR, PPL with 95 %
               confidence intervals, steps, ...) plus the mean number of nodes and forgotten nodes;
@@ -61,13 +62,6 @@ def parse_args(argv) -> argparse.Namespace:
     return args
 
 
-def forgetting_overrides(fraction: float) -> list[str]:
-    """Config overrides for forgetting fraction p (0: forgetting off)."""
-    if fraction == 0:
-        return ["agent.forgetting=false"]
-    return ["agent.forgetting=true", f"agent.forget_fraction={fraction}"]
-
-
 def dataset_name(path: str) -> str:
     return Path(path).stem
 
@@ -92,25 +86,24 @@ def sweep(args) -> dict:
 
     from memonav_jax import world
     from memonav_jax.acting.restore import load_policy
-    from memonav_jax.evaluate.batch import evaluate_pool
+    from memonav_jax.evaluate.batch import evaluate_pool_at_fractions
 
+    _, actor, variables, loc_variables = load_policy(args.checkpoint, args.step,
+                                                     list(args.overrides) + ["agent.forgetting=true"])
     datasets: dict = {}
-    params_of: dict = {}
-    for p in args.fractions:
-        cfg, actor, variables, loc_variables = load_policy(args.checkpoint, args.step,
-                                                           list(args.overrides) + forgetting_overrides(p))
-        for path in args.episodes:
-            name = dataset_name(path)
-            path_actor = world.dataset_actor(actor, path)  # the file's scenes, whatever the training config's
-            if name not in params_of:
-                _, params_of[name] = world.dataset_params(path_actor.env, path, limit=args.limit)
-                most_goals = int(np.max(jax.device_get(params_of[name].pool.num_goals)))
-                datasets[name] = {"file": path, "num_goals": most_goals, "by_fraction": []}
-            results = evaluate_pool(path_actor, variables, loc_variables, params_of[name], jax.random.PRNGKey(args.seed),
-                                    chunk=args.chunk, greedy=args.greedy)
-            summary = summarise_results(params_of[name], results)
-            datasets[name]["by_fraction"].append({"p": p, "summary": summary})
-            print(f"p={p:.2f} {name}: SR/PR {100 * summary['pr']:.1f} %, SPL/PPL {100 * summary['ppl']:.1f} %",
+    for path in args.episodes:
+        name = dataset_name(path)
+        path_actor = world.dataset_actor(actor, path)  # the file's scenes, whatever the training config's
+        _, params = world.dataset_params(path_actor.env, path, limit=args.limit)
+        most_goals = int(np.max(jax.device_get(params.pool.num_goals)))
+        results = evaluate_pool_at_fractions(path_actor, variables, loc_variables, params,
+                                             jax.random.PRNGKey(args.seed), args.fractions, chunk=args.chunk,
+                                             greedy=args.greedy)
+        rows = [{"p": p, "summary": summarise_results(params, r)} for p, r in zip(args.fractions, results)]
+        datasets[name] = {"file": path, "num_goals": most_goals, "by_fraction": rows}
+        for row in rows:
+            summary = row["summary"]
+            print(f"p={row['p']:.2f} {name}: SR/PR {100 * summary['pr']:.1f} %, SPL/PPL {100 * summary['ppl']:.1f} %",
                   file=sys.stderr)
     return datasets
 

@@ -145,12 +145,13 @@ class Actor:
         return goal_cache.pool_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth)
 
     def act(self, variables, loc_variables, carry: RolloutCarry, key, greedy: bool = False, forgetting=None,
-            goal_table=None, sample_keys=None):
+            goal_table=None, sample_keys=None, forget_fraction=None):
         """One agent decision for the batch: returns (action, log_prob, value, loc, output, agent_state).
 
         goal_table: optional (P, K, D) pool goal embeddings (`goal_table`) used instead of F_vis on
         the goal panoramas.  sample_keys: optional (B,) keys, one per env, to sample each env's
         action with its own key (so an env's actions do not depend on its batch position).
+        forget_fraction: optional (B,) per-env forgetting fraction p (`policy.agent_step`).
         With agent.goal_match F_loc embeds the goal panoramas beside the current ones."""
         state = carry.env_state
         k_net, k_sample = jax.random.split(key)
@@ -164,7 +165,8 @@ class Actor:
             obs = obs.with_goal_embedding(goal_table[state.episode.episode, state.episode.goal_index])
         out, agent_state = self.agent.step({"policy": variables, "loc": loc_variables}, carry.agent_state, obs,
                                            state.info["episode_start"], state.info["goal_changed"], k_net,
-                                           train=False, forgetting=forgetting, loc=loc)
+                                           train=False, forgetting=forgetting, loc=loc,
+                                           forget_fraction=forget_fraction)
         if sample_keys is None:
             sampled = jax.random.categorical(k_sample, out.logits)
         else:

@@ -74,11 +74,11 @@ class Agent:
         return obs.replace(goal_loc=self.localise(variables, obs.goal))
 
     def step(self, variables: dict, state: policy.AgentState, obs: Observation, episode_start, goal_changed, key,
-             train: bool = False, forgetting: bool | None = None, loc=None):
+             train: bool = False, forgetting: bool | None = None, loc=None, forget_fraction=None):
         """One agent step (`policy.agent_step`): memory update, network, forgetting.
 
         obs: any `Observation` of B envs; episode_start, goal_changed (B,) bool; key: PRNG key;
-        train, forgetting as `policy.agent_step`.  loc: (B, D) F_loc embeddings of the current
+        train, forgetting, forget_fraction as `policy.agent_step`.  loc: (B, D) F_loc embeddings of the current
         panoramas; None → F_loc of obs.current (an EmbeddedObservation needs loc given: the
         memory is built from it).  With
         goal_match, goal_loc comes from obs or from F_loc of an ImageObservation's goal.
@@ -89,4 +89,4 @@ class Agent:
             loc = self.localise(variables, obs.current)
         obs = self.with_goal_loc(variables, obs)
         return policy.agent_step(variables["policy"], state, obs, loc, episode_start, goal_changed, self.cfg, key,
-                                 train=train, forgetting=forgetting)
+                                 train=train, forgetting=forgetting, forget_fraction=forget_fraction)

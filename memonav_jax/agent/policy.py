@@ -483,7 +483,7 @@ def init_params(cfg: AgentConfig, key, obs_shape: tuple[int, int] = (64, 252)) -
 
 
 def agent_step(params: dict, state: AgentState, obs: Observation, loc_embedding, episode_start, goal_changed,
-               cfg: AgentConfig, key, train: bool = False, forgetting: bool | None = None):
+               cfg: AgentConfig, key, train: bool = False, forgetting: bool | None = None, forget_fraction=None):
     """One pure agent step for a batch of B envs.
 
     params: the variables {'params', 'batch_stats'}.  state: AgentState of the previous step.
@@ -491,7 +491,8 @@ def agent_step(params: dict, state: AgentState, obs: Observation, loc_embedding,
     checked by its `validate`).  loc_embedding: (B, D) F_loc embedding of obs (ignored, may be
     None, for cnnlstm).  episode_start, goal_changed: (B,) bool.  key: PRNG key (dropout when
     train; the random_node LTM).  train, forgetting: static Python bools; forgetting None →
-    cfg.forgetting_active(train).  Order: step_memory (localise; reset at episode start; restore
+    cfg.forgetting_active(train).  forget_fraction: optional (B,) per-env p in [0, 1) instead of
+    cfg.forget_fraction (the forgetting sweep runs every p in one batch).  Order: step_memory (localise; reset at episode start; restore
     all on goal change) → network with the forget mask left by the previous step → if forgetting,
     forget_lowest(memory, this step's goal attention) for the next step.
     Returns (PolicyOutput, new AgentState).  The new state keeps the old prev_action: set the
@@ -509,8 +510,9 @@ def agent_step(params: dict, state: AgentState, obs: Observation, loc_embedding,
                                        forgetting=forgetting, rngs=step_rngs(key, train),
                                        loc_embedding=loc_embedding if cfg.goal_match else None)
     if forgetting:
-        memory = jax.vmap(graph_memory.forget_lowest, in_axes=(0, 0, None))(
-            memory, out.goal_attention, cfg.forget_fraction)
+        fraction = cfg.forget_fraction if forget_fraction is None else forget_fraction
+        memory = jax.vmap(graph_memory.forget_lowest, in_axes=(0, 0, None if forget_fraction is None else 0))(
+            memory, out.goal_attention, fraction)
     new_state = current.replace(
         memory=memory, lstm_h=carry.lstm_h, lstm_c=carry.lstm_c, frames=carry.frames,
         ltm=out.ltm_out if cfg.ltm == "recurrent" else current.ltm, goal_attention=out.goal_attention)

@@ -64,12 +64,13 @@ def step_keys(run_keys, k_net, t):
 
 
 def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, episode_ids, key,
-                 greedy: bool = False, forgetting: bool | None = None, expert: bool = False) -> EpisodeResult:
+                 greedy: bool = False, forgetting: bool | None = None, expert: bool = False,
+                 forget_fraction=None) -> EpisodeResult:
     """Plays pool episodes `episode_ids` (E,) to the end (or max_steps). Returns `EpisodeResult` (E).
 
     With `expert` the in-env shortest-path expert acts instead of the policy (its P(STOP) is 1 where
     it stops, else 0; the memory stays empty): the reference for every measure, with the same
-    actuation noise.
+    actuation noise.  forget_fraction: optional (E,) per-episode forgetting fraction p.
 
     Each episode's randomness (actuation noise, sampled actions) comes from `key` folded with its
     pool index, so its result does not depend on which other episodes share its batch (the chunk
@@ -98,7 +99,7 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
         else:
             action, _, _, _, out, agent_state = actor.act(variables, loc_variables, c, net_key, greedy=greedy,
                                                           forgetting=forgetting, goal_table=table,
-                                                          sample_keys=sample_keys)
+                                                          sample_keys=sample_keys, forget_fraction=forget_fraction)
             stop_prob = jax.nn.softmax(out.logits, axis=-1)[:, STOP]
         nxt = jax.vmap(env.step, in_axes=(None, 0, 0, None))(env_params, c.env_state, action, False)
         running = ~rec.done
@@ -132,7 +133,8 @@ def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams,
 
     Keys: the `RESULT_NAMES` (metrics of `metrics.episode_metrics`), nodes, forgotten,
     ended_by_stop, stop_distance, "stop_" + each `STOP_FIELDS` of the episode's `StopTally`
-    (see `stop_summary`), action_counts (P, 4), blocked_forwards (P,) and turn_reversals (P,) (`behaviour.ActionTally`).
+    (see `stop_summary`), action_counts (P, 4), blocked_forwards (P,) and turn_reversals (P,)
+    (`behaviour.ActionTally`).
 
     Episodes run `chunk` at a time (the last chunk is padded with repeats of its last episode, so
     one compilation serves every chunk).  With a `data` mesh the chunk's envs are sharded over
@@ -140,37 +142,68 @@ def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams,
     is called with the number of episodes finished after each chunk.  `expert`: the in-env
     expert acts instead of the policy (`run_episodes`).
     """
+    ids = np.arange(env_params.num_episodes, dtype=np.int32)
+    record = play(actor, variables, loc_variables, env_params, key, ids, None, chunk, greedy, forgetting,
+                  progress, mesh, expert)
+    return pool_results(env_params, record)
+
+
+def evaluate_pool_at_fractions(actor: Actor, variables, loc_variables, env_params: EnvParams, key, fractions,
+                               chunk: int = 1024, greedy: bool = False, progress=None, mesh=None) -> list[dict]:
+    """Runs every pool episode at every forgetting fraction p of `fractions` (F,), all in the same
+    batches; returns one `evaluate_pool` result per p.  Each episode has the same randomness at
+    every p, and p = 0 forgets nothing (the same as forgetting off).  The policy's agent config
+    must have forgetting on."""
+    total = env_params.num_episodes
+    ids = np.tile(np.arange(total, dtype=np.int32), len(fractions))
+    per_env = np.repeat(np.asarray(fractions, np.float32), total)
+    record = play(actor, variables, loc_variables, env_params, key, ids, per_env, chunk, greedy, True,
+                  progress, mesh, False)
+    take = lambda i: jax.tree_util.tree_map(lambda x: x[i * total:(i + 1) * total], record)
+    return [pool_results(env_params, take(i)) for i in range(len(fractions))]
+
+
+def play(actor: Actor, variables, loc_variables, env_params: EnvParams, key, episode_ids, fractions, chunk: int,
+         greedy: bool, forgetting: bool | None, progress, mesh, expert: bool) -> EpisodeResult:
+    """`run_episodes` over pool episodes `episode_ids` (N,) numpy int32, `chunk` at a time, at the
+    per-episode forgetting fractions `fractions` (N,) (None: the config's); returns the numpy
+    `EpisodeResult` (N)."""
     from memonav_jax import parallel
 
-    total = env_params.num_episodes
+    total = len(episode_ids)
     devices = 1 if mesh is None else mesh.size
     chunk = -(-min(chunk, total) // devices) * devices
     if mesh is not None:
         variables, loc_variables, env_params = parallel.replicate((variables, loc_variables, env_params), mesh)
     run = jax.jit(run_episodes, static_argnums=(0,), static_argnames=("greedy", "forgetting", "expert"))
+    put = (lambda x: jnp.asarray(x)) if mesh is None else (lambda x: parallel.shard_envs(x, mesh))
     parts = []
     for lo in range(0, total, chunk):
         count = min(chunk, total - lo)
-        ids = np.minimum(np.arange(lo, lo + chunk), lo + count - 1).astype(np.int32)
-        ids = jnp.asarray(ids) if mesh is None else parallel.shard_envs(ids, mesh)
-        rec = run(actor, variables, loc_variables, env_params, ids, key,
-                  greedy=greedy, forgetting=forgetting, expert=expert)
+        rows = np.minimum(np.arange(lo, lo + chunk), lo + count - 1)
+        fraction = None if fractions is None else put(fractions[rows])
+        rec = run(actor, variables, loc_variables, env_params, put(episode_ids[rows]), key,
+                  greedy=greedy, forgetting=forgetting, expert=expert, forget_fraction=fraction)
         parts.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:count], jax.device_get(rec)))
         if progress is not None:
             progress(count)
-    cat = lambda get: np.concatenate([get(p) for p in parts])
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
+
+
+def pool_results(env_params: EnvParams, record: EpisodeResult) -> dict:
+    """The `evaluate_pool` dict of a numpy `EpisodeResult` (P) of every pool episode in order."""
     pool = jax.device_get(env_params.pool)
     batch = metrics.EpisodeBatch(
-        num_goals=np.asarray(pool.num_goals), goals_reached=cat(lambda p: p.measures["episode/goals_reached"]),
-        path_length=cat(lambda p: p.measures["episode/path_length"]).astype(np.float64),
-        leg_lengths=np.asarray(pool.leg_geodesic, np.float64), steps=cat(lambda p: p.measures["episode/steps"]))
+        num_goals=np.asarray(pool.num_goals), goals_reached=record.measures["episode/goals_reached"],
+        path_length=record.measures["episode/path_length"].astype(np.float64),
+        leg_lengths=np.asarray(pool.leg_geodesic, np.float64), steps=record.measures["episode/steps"])
     scores = metrics.episode_metrics(batch)
     out = {name: scores[key] for name, key in RESULT_NAMES.items()}
-    out.update(nodes=cat(lambda p: p.nodes), forgotten=cat(lambda p: p.forgotten),
-               ended_by_stop=cat(lambda p: p.ended_by_stop), stop_distance=cat(lambda p: p.stop_distance))
-    out.update({f"stop_{name}": cat(lambda p: getattr(p.stops, name)) for name in STOP_FIELDS})
-    out.update(action_counts=cat(lambda p: p.actions.counts), blocked_forwards=cat(lambda p: p.actions.blocked),
-               turn_reversals=cat(lambda p: p.actions.reversals))
+    out.update(nodes=record.nodes, forgotten=record.forgotten, ended_by_stop=record.ended_by_stop,
+               stop_distance=record.stop_distance)
+    out.update({f"stop_{name}": getattr(record.stops, name) for name in STOP_FIELDS})
+    out.update(action_counts=record.actions.counts, blocked_forwards=record.actions.blocked,
+               turn_reversals=record.actions.reversals)
     return out
 
 

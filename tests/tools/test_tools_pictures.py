@@ -85,30 +85,43 @@ def test_resolve_steps_and_check_ids():
 def test_sweep_writes_json_table_and_figure(fake_run, tmp_path, capsys):
     run, dataset = fake_run
     out = tmp_path / "sweep"
-    # one fraction keeps the test fast (each p compiles the evaluation); p = 0 is checked below
-    rc = sweep_forgetting.main(["--checkpoint", str(run), "--episodes", str(dataset), "--fractions", "0.5",
+    rc = sweep_forgetting.main(["--checkpoint", str(run), "--episodes", str(dataset), "--fractions", "0", "0.5",
                                 "--out", str(out), "--seed", "3"])
     assert rc == 0, capsys.readouterr().err
     record = json.loads((out / "sweep.json").read_text())
     rows = record["datasets"]["val_easy"]["by_fraction"]
-    assert [r["p"] for r in rows] == [0.5] and record["seed"] == 3
-    summary = rows[0]["summary"]
-    assert summary["episodes"] == 2 and 0.0 <= summary["ppl"] <= 1.0 and summary["steps"] == MAX_STEPS
-    assert summary["forgotten_nodes"] >= max(1.0, 0.5 * summary["nodes"] - 1), "p = 0.5 forgets ⌊N/2⌋ nodes"
+    assert [r["p"] for r in rows] == [0.0, 0.5] and record["seed"] == 3
+    kept, halved = (r["summary"] for r in rows)
+    assert halved["episodes"] == 2 and 0.0 <= halved["ppl"] <= 1.0 and halved["steps"] == MAX_STEPS
+    assert halved["forgotten_nodes"] >= max(1.0, 0.5 * halved["nodes"] - 1), "p = 0.5 forgets ⌊N/2⌋ nodes"
+    assert kept["forgotten_nodes"] == 0.0
     table = (out / "sweep.md").read_text().strip().splitlines()
     assert table[0] == "| p | val_easy SR / PR | val_easy SPL / PPL |"
-    assert [line.split("|")[1].strip() for line in table[2:]] == ["0.5"]
+    assert [line.split("|")[1].strip() for line in table[2:]] == ["0", "0.5"]
     assert_png(out / "sweep.png")
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("fraction, forgetting", [(0.0, False), (0.4, True)])
-def test_sweep_switches_forgetting_per_fraction(fake_run, fraction, forgetting):
-    from memonav_jax.acting.restore import load_policy
+def test_every_fraction_in_one_batch_equals_its_own_evaluation(fake_run):
+    import jax
+    import numpy as np
 
-    cfg, *_ = load_policy(fake_run[0], overrides=sweep_forgetting.forgetting_overrides(fraction))
-    assert cfg.agent.forgetting is forgetting
-    assert not forgetting or cfg.agent.forget_fraction == fraction
+    from memonav_jax import world
+    from memonav_jax.acting.restore import load_policy
+    from memonav_jax.evaluate.batch import evaluate_pool, evaluate_pool_at_fractions
+
+    run, dataset = fake_run
+    _, actor, variables, loc = load_policy(run, overrides=["agent.forgetting=true"])
+    actor = world.dataset_actor(actor, str(dataset))
+    _, params = world.dataset_params(actor.env, str(dataset))
+    key = jax.random.PRNGKey(4)
+    together = evaluate_pool_at_fractions(actor, variables, loc, params, key, [0.0, 0.5])
+    for fraction, batched in zip([0.0, 0.5], together):
+        over = ["agent.forgetting=false"] if fraction == 0 else ["agent.forgetting=true", f"agent.forget_fraction={fraction}"]
+        _, alone_actor, *_ = load_policy(run, overrides=over)
+        alone = evaluate_pool(world.dataset_actor(alone_actor, str(dataset)), variables, loc, params, key)
+        for name in ("steps", "path_length", "nodes", "forgotten", "action_counts"):
+            np.testing.assert_allclose(batched[name], alone[name], rtol=1e-5, err_msg=f"p={fraction} {name}")
 
 
 @pytest.mark.slow
