@@ -229,7 +229,8 @@ def train(exp: Experiment, model: str, runner: Runner, finished: Callable[[Path]
         return None
     record = {"model": model, "commit": git_commit(), "train_wall_s": round(wall_s, 1),
               "env_steps": env_steps_of(exp.run_dir(model)), "agent_overrides": list(MODELS[model]),
-              "recipe": exp.config, "recipe_overrides": recipe_overrides(exp.overrides), "finished": time.strftime("%Y-%m-%d")}
+              "recipe": exp.config, "recipe_overrides": recipe_overrides(exp.overrides),
+              "finished": time.strftime("%Y-%m-%d")}
     done.write_text(json.dumps(record, indent=1))
     return record
 

@@ -492,7 +492,8 @@ def agent_step(params: dict, state: AgentState, obs: Observation, loc_embedding,
     None, for cnnlstm).  episode_start, goal_changed: (B,) bool.  key: PRNG key (dropout when
     train; the random_node LTM).  train, forgetting: static Python bools; forgetting None →
     cfg.forgetting_active(train).  forget_fraction: optional (B,) per-env p in [0, 1) instead of
-    cfg.forget_fraction (the forgetting sweep runs every p in one batch).  Order: step_memory (localise; reset at episode start; restore
+    cfg.forget_fraction (the forgetting sweep runs every p in one batch).
+    Order: step_memory (localise; reset at episode start; restore
     all on goal change) → network with the forget mask left by the previous step → if forgetting,
     forget_lowest(memory, this step's goal attention) for the next step.
     Returns (PolicyOutput, new AgentState).  The new state keeps the old prev_action: set the

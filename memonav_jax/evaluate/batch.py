@@ -143,7 +143,7 @@ def evaluate_pool(actor: Actor, variables, loc_variables, env_params: EnvParams,
     expert acts instead of the policy (`run_episodes`).
     """
     ids = np.arange(env_params.num_episodes, dtype=np.int32)
-    record = play(actor, variables, loc_variables, env_params, key, ids, None, chunk, greedy, forgetting,
+    record = play_episodes(actor, variables, loc_variables, env_params, key, ids, None, chunk, greedy, forgetting,
                   progress, mesh, expert)
     return pool_results(env_params, record)
 
@@ -157,14 +157,14 @@ def evaluate_pool_at_fractions(actor: Actor, variables, loc_variables, env_param
     total = env_params.num_episodes
     ids = np.tile(np.arange(total, dtype=np.int32), len(fractions))
     per_env = np.repeat(np.asarray(fractions, np.float32), total)
-    record = play(actor, variables, loc_variables, env_params, key, ids, per_env, chunk, greedy, True,
+    record = play_episodes(actor, variables, loc_variables, env_params, key, ids, per_env, chunk, greedy, True,
                   progress, mesh, False)
     take = lambda i: jax.tree_util.tree_map(lambda x: x[i * total:(i + 1) * total], record)
     return [pool_results(env_params, take(i)) for i in range(len(fractions))]
 
 
-def play(actor: Actor, variables, loc_variables, env_params: EnvParams, key, episode_ids, fractions, chunk: int,
-         greedy: bool, forgetting: bool | None, progress, mesh, expert: bool) -> EpisodeResult:
+def play_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, key, episode_ids, fractions,
+                  chunk: int, greedy: bool, forgetting: bool | None, progress, mesh, expert: bool) -> EpisodeResult:
     """`run_episodes` over pool episodes `episode_ids` (N,) numpy int32, `chunk` at a time, at the
     per-episode forgetting fractions `fractions` (N,) (None: the config's); returns the numpy
     `EpisodeResult` (N)."""

@@ -77,7 +77,8 @@ def dataset_name(path: str) -> str:
 
 
 def evaluate_dataset(actor, variables, loc_variables, path: str, seed: int, chunk: int,
-                     greedy: bool, limit: int | None = None, mesh=None, expert: bool = False) -> tuple[dict, list[dict]]:
+                     greedy: bool, limit: int | None = None, mesh=None,
+                     expert: bool = False) -> tuple[dict, list[dict]]:
     """(summary, per-episode records) of one dataset file (its first `limit` episodes if given)."""
     from memonav_jax import world
     from memonav_jax.evaluate import behaviour
@@ -105,7 +106,8 @@ def evaluate_dataset(actor, variables, loc_variables, path: str, seed: int, chun
                                                       "path_length", "steps", "nodes", "forgotten")},
                     "stop_distance": float(res["stop_distance"][i]) if res["ended_by_stop"][i] else None,
                     "actions": {name: int(res["action_counts"][i, a]) for a, name in behaviour.ACTION_NAMES.items()},
-                    "blocked_forwards": int(res["blocked_forwards"][i]), "turn_reversals": int(res["turn_reversals"][i]),
+                    "blocked_forwards": int(res["blocked_forwards"][i]),
+                    "turn_reversals": int(res["turn_reversals"][i]),
                     "ended_by": str(reasons[i])}
                    for i, e in enumerate(eps)]
     return summary, per_episode
