@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -117,5 +118,19 @@ def interrupted_message(stop, run_dir: str) -> str:
     return f"stopped by {stop.signal_name} before the first checkpoint; nothing to resume (start the run again)"
 
 
+def exit_now_if_compiling(status: int, exit_process=os._exit) -> None:
+    """Ends the process with `status` at once (stdout and stderr flushed) while an ahead-of-time
+    compile thread (`train.ahead`, threads named compile-*) is still alive: interpreter shutdown
+    would tear that daemon thread down inside an XLA compilation and abort the process ("FATAL:
+    exception not rethrown", signal 6) instead of exiting with `status`.  The job has written its
+    checkpoints and closed its logs by then (checkpoints are saved synchronously)."""
+    if any(t.name.startswith("compile-") and t.is_alive() for t in threading.enumerate()):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        exit_process(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    exit_now_if_compiling(code)
+    sys.exit(code)

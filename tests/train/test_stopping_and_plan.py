@@ -97,3 +97,22 @@ def test_a_missing_tensorboardx_is_a_warning_and_the_metrics_still_go_to_jsonl(t
     logger.close()
     assert "tensorboardX is not installed" in capsys.readouterr().err
     assert json.loads((tmp_path / "metrics.jsonl").read_text()) == {"step": 1, "bc/accuracy": 0.5}
+
+
+def test_the_process_exits_at_once_only_while_a_compile_thread_is_alive():
+    import threading
+
+    from memonav_jax.train.__main__ import exit_now_if_compiling
+
+    exits = []
+    exit_now_if_compiling(130, exit_process=exits.append)
+    assert exits == []  # no compile thread: the normal interpreter shutdown
+    release = threading.Event()
+    busy = threading.Thread(target=release.wait, name="compile-0", daemon=True)
+    busy.start()
+    try:
+        exit_now_if_compiling(130, exit_process=exits.append)
+    finally:
+        release.set()
+        busy.join()
+    assert exits == [130]
