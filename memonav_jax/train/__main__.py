@@ -118,13 +118,14 @@ def interrupted_message(stop, run_dir: str) -> str:
     return f"stopped by {stop.signal_name} before the first checkpoint; nothing to resume (start the run again)"
 
 
-def exit_now_if_compiling(status: int, exit_process=os._exit) -> None:
+def exit_now_if_compiling(status: int, exit_process=os._exit, threads=threading.enumerate) -> None:
     """Ends the process with `status` at once (stdout and stderr flushed) while an ahead-of-time
     compile thread (`train.ahead`, threads named compile-*) is still alive: interpreter shutdown
     would tear that daemon thread down inside an XLA compilation and abort the process ("FATAL:
     exception not rethrown", signal 6) instead of exiting with `status`.  The job has written its
-    checkpoints and closed its logs by then (checkpoints are saved synchronously)."""
-    if any(t.name.startswith("compile-") and t.is_alive() for t in threading.enumerate()):
+    checkpoints and closed its logs by then (checkpoints are saved synchronously).  `threads()` lists
+    the live threads."""
+    if any(t.name.startswith("compile-") and t.is_alive() for t in threads()):
         sys.stdout.flush()
         sys.stderr.flush()
         exit_process(status)

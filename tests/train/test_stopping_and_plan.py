@@ -104,15 +104,19 @@ def test_the_process_exits_at_once_only_while_a_compile_thread_is_alive():
 
     from memonav_jax.train.__main__ import exit_now_if_compiling
 
-    exits = []
-    exit_now_if_compiling(130, exit_process=exits.append)
-    assert exits == []  # no compile thread: the normal interpreter shutdown
+    idle = threading.Thread(target=lambda: None, name="compile-0")  # never started: not alive
     release = threading.Event()
-    busy = threading.Thread(target=release.wait, name="compile-0", daemon=True)
+    busy = threading.Thread(target=release.wait, name="compile-1", daemon=True)
+    other = threading.Thread(target=release.wait, name="loader", daemon=True)
     busy.start()
+    other.start()
+    exits = []
     try:
-        exit_now_if_compiling(130, exit_process=exits.append)
+        exit_now_if_compiling(130, exit_process=exits.append, threads=lambda: [idle, other])
+        assert exits == []  # no live compile thread: the normal interpreter shutdown
+        exit_now_if_compiling(130, exit_process=exits.append, threads=lambda: [idle, other, busy])
     finally:
         release.set()
         busy.join()
+        other.join()
     assert exits == [130]
