@@ -171,6 +171,9 @@ class DAggerConfig:
     stop_weight, stop_calibrated: as in `BCConfig`.
     goal_yaw_augment: each pool round's goal panoramas rolled by a random column shift per goal.
     bearing_coef, vis_lr_scale, prev_action_dropout: as in `BCConfig`.
+    rehearsal_envs: expert streams (`BCConfig`'s random-phase clips, `rollout_len` steps) replayed
+    beside each rollout, whose BC loss (this section's loss settings) is added with weight
+    rehearsal_coef, so on-policy updates do not undo what BC learnt on the expert's paths (0: off).
     """
 
     updates: int = 500
@@ -194,11 +197,13 @@ class DAggerConfig:
     bearing_coef: float = 0.0
     vis_lr_scale: float = 1.0
     prev_action_dropout: float = 0.0
+    rehearsal_envs: int = 0
+    rehearsal_coef: float = 1.0
 
     def __post_init__(self):
         configlib.check_choices(self, "dagger")
         _positive("dagger", self, "updates", "num_envs", "rollout_len", "lr", "max_grad_norm", "stop_weight")
-        _non_negative("dagger", self, "bearing_coef", "vis_lr_scale")
+        _non_negative("dagger", self, "bearing_coef", "vis_lr_scale", "rehearsal_envs", "rehearsal_coef")
         _check_dropout_rate("dagger", self.prev_action_dropout)
         for name in ("beta_start", "beta_end"):
             if not 0 <= getattr(self, name) <= 1:
@@ -331,9 +336,11 @@ def stage_lengths(cfg: Config) -> dict[str, int]:
 
 
 def env_steps_per_update(cfg: Config, stage: str) -> int | None:
-    """Env-steps one update of `stage` takes (envs × steps per env), None for a stage without envs."""
+    """Env-steps one update of `stage` takes (envs × steps per env, DAgger's rehearsal streams
+    included), None for a stage without envs."""
     section = getattr(cfg, stage, None)
     num_envs = getattr(section, "num_envs", None)
+    num_envs = num_envs and num_envs + getattr(section, "rehearsal_envs", 0)
     steps = getattr(section, "clip_len", None) or getattr(section, "rollout_len", None)
     return num_envs * steps if num_envs and steps else None
 

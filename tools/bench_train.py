@@ -148,6 +148,7 @@ def stage_setup(stage: str, actor, cfg, params, key, mesh):
     import jax
 
     from memonav_jax import parallel
+    from memonav_jax.config import env_steps_per_update
     from memonav_jax.train import bc, dagger, ppo
     from memonav_jax.train.job import fresh_loc, fresh_policy
     from memonav_jax.train.state import new_train_state
@@ -160,9 +161,9 @@ def stage_setup(stage: str, actor, cfg, params, key, mesh):
         steps = cfg.ppo.num_envs * cfg.ppo.rollout_len
     elif stage == "dagger":
         state = new_train_state(variables, loc_variables, dagger.dagger_optimizer(cfg.dagger), key)
-        carry = jax.jit(actor.initial_carry, static_argnums=2)(params, key, cfg.dagger.num_envs)
+        carry = jax.jit(lambda p, k: dagger.initial_carry(actor, cfg.dagger, p, k))(params, key)
         update = lambda p, s, c: dagger.dagger_update(actor, cfg.dagger, p, s, c)
-        steps = cfg.dagger.num_envs * cfg.dagger.rollout_len
+        steps = env_steps_per_update(cfg, "dagger")
     else:
         state = new_train_state(variables, loc_variables, bc.bc_optimizer(cfg.bc), key)
         carry = jax.jit(lambda p, k: bc.initial_streams(actor, cfg.bc, p, k))(params, key)

@@ -19,7 +19,7 @@ import optax
 from memonav_jax.acting import imitation
 from memonav_jax.acting.actor import Actor
 from memonav_jax.agent import policy
-from memonav_jax.config import BCConfig
+from memonav_jax.config import BCConfig, DAggerConfig
 from memonav_jax.env import metrics as env_metrics
 from memonav_jax.env.geodesic import STOP
 from memonav_jax.env.navenv import EnvParams, NavState
@@ -58,11 +58,12 @@ def stop_parts(actor: Actor, env_params: EnvParams, records, logits, stopped) ->
                                         jnp.ones_like(stopped, bool))
 
 
-def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig, env_params: EnvParams, start, records, key,
-            train: bool = True):
+def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig | DAggerConfig, env_params: EnvParams, start,
+            records, key, train: bool = True):
     """The BC objective of a clip (T, B): weighted CE + aux_coef · (have-been + distance)
     + bearing_coef · bearing.  With cfg.prev_action_dropout (and train) the policy does not see
-    the previous action at a random share of the steps."""
+    the previous action at a random share of the steps.  cfg: the section whose loss settings
+    (stop_weight, stop_calibrated, aux_coef, bearing_coef, vis_lr_scale, prev_action_dropout) apply."""
     variables = {"params": params, "batch_stats": state.batch_stats}
     hidden = imitation.previous_action_dropout(jax.random.fold_in(key, 1), records.action.shape,
                                                cfg.prev_action_dropout if train else 0.0)

@@ -7,6 +7,10 @@ policy's sampled action; a wrong learner STOP is handled by `wrong_stop` and cou
 the LSTM and the previous-action input are built from the executed (the learner's own) trajectory.
 The loss is the class-weighted CE against the expert's labels, the auxiliary losses, and the
 critic's squared error against these rollouts' GAE returns, so PPO starts with a trained value head.
+
+With `rehearsal_envs` > 0 each update also replays the next clip of that many expert streams (BC's
+random-phase clips, `rollout_len` steps) and adds `rehearsal_coef` × their BC loss: on-policy
+labels alone pull the policy away from the expert's paths it learnt in BC.
 """
 
 from __future__ import annotations
@@ -14,15 +18,39 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import optax
+from flax import struct
 
 from memonav_jax.acting import imitation
 from memonav_jax.acting.actor import Actor, RolloutCarry
+from memonav_jax.agent import policy
 from memonav_jax.config import DAggerConfig
 from memonav_jax.env.geodesic import STOP
-from memonav_jax.env.navenv import EnvParams
+from memonav_jax.env.navenv import EnvParams, NavState
 from memonav_jax.train import bc, losses
 from memonav_jax.train.ppo import episode_metrics
 from memonav_jax.train.state import TrainState, apply_gradients, clipped_adam
+
+
+REHEARSAL_KEY_ID = 7  # folded into the update's loss key
+
+
+@struct.dataclass
+class DAggerCarry:
+    """rollout: the learner's envs (B = num_envs), carried across updates; streams: the expert
+    streams replayed as BC clips (B = rehearsal_envs), None without rehearsal."""
+
+    rollout: RolloutCarry
+    streams: NavState | None = None
+
+
+def initial_carry(actor: Actor, cfg: DAggerConfig, env_params: EnvParams, key) -> DAggerCarry:
+    """The learner's `num_envs` fresh envs and, with rehearsal, `rehearsal_envs` expert streams at
+    random phases (up to one clip)."""
+    streams = None
+    if cfg.rehearsal_envs:
+        streams = imitation.warm_start(actor, env_params, jax.random.fold_in(key, REHEARSAL_KEY_ID),
+                                       cfg.rehearsal_envs, cfg.rollout_len)
+    return DAggerCarry(rollout=actor.initial_carry(env_params, key, cfg.num_envs), streams=streams)
 
 
 def dagger_optimizer(cfg: DAggerConfig) -> optax.GradientTransformation:
@@ -51,18 +79,37 @@ def dagger_loss(params, state: TrainState, actor: Actor, cfg: DAggerConfig, env_
     return total + bc.bearing_term(parts, actor, env_params, segment.records, out, cfg.bearing_coef), parts
 
 
-def dagger_update(actor: Actor, cfg: DAggerConfig, env_params: EnvParams, state: TrainState, carry: RolloutCarry):
+def rehearsal_gradient(actor: Actor, cfg: DAggerConfig, env_params: EnvParams, state: TrainState,
+                       streams: NavState, key):
+    """The gradient of BC's loss (`bc.bc_loss` with this section's loss settings) on the streams'
+    next clip (T = rollout_len, B = rehearsal_envs). Returns (grads, streams, parts)."""
+    start = actor.shard(policy.initial_agent_state(actor.cfg, cfg.rehearsal_envs))
+    streams, records, _ = imitation.expert_clip(actor, state.loc_variables, env_params, streams, cfg.rollout_len)
+    grads, parts = jax.grad(bc.bc_loss, has_aux=True)(state.params, state, actor, cfg, env_params, start, records,
+                                                      key)
+    return grads, streams, parts
+
+
+def dagger_update(actor: Actor, cfg: DAggerConfig, env_params: EnvParams, state: TrainState, carry: DAggerCarry):
     """One DAgger update. Returns (state, carry, metrics dict of scalars with 'dagger/...' keys)."""
     key, k_roll, k_loss = jax.random.split(state.key, 3)
     beta = beta_at(cfg, state.update)
-    start = carry.agent_state
-    state = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats, actor.observation(carry.env_state)))
-    carry, segment, stats, last_value = imitation.learner_segment(
-        actor, state.variables, state.loc_variables, env_params, carry, k_roll, cfg.rollout_len, beta, cfg.wrong_stop)
+    start = carry.rollout.agent_state
+    state = state.replace(batch_stats=actor.updated_input_stats(
+        state.batch_stats, actor.observation(carry.rollout.env_state)))
+    rollout, segment, stats, last_value = imitation.learner_segment(
+        actor, state.variables, state.loc_variables, env_params, carry.rollout, k_roll, cfg.rollout_len, beta,
+        cfg.wrong_stop)
     rec = segment.records
     _, returns = losses.gae(rec.reward, rec.value, rec.done, last_value, cfg.gamma, cfg.gae_lambda)
     grads, parts = jax.grad(dagger_loss, has_aux=True)(state.params, state, actor, cfg, env_params, start,
                                                        segment, returns, k_loss)
+    streams = carry.streams
+    if cfg.rehearsal_envs:
+        rehearsal, streams, rehearsed = rehearsal_gradient(actor, cfg, env_params, state, streams,
+                                                           jax.random.fold_in(k_loss, REHEARSAL_KEY_ID))
+        grads = jax.tree_util.tree_map(lambda g, r: g + cfg.rehearsal_coef * r, grads, rehearsal)
+        parts.update({f"rehearsal/{k}": v for k, v in rehearsed.items()})
     parts["grad_norm"] = optax.global_norm(grads)
     state = apply_gradients(state, grads, dagger_optimizer(cfg))
     metrics = {f"dagger/{k}": v for k, v in parts.items()}
@@ -71,4 +118,5 @@ def dagger_update(actor: Actor, cfg: DAggerConfig, env_params: EnvParams, state:
     metrics["dagger/expert_executed"] = (rec.action == segment.expert_action).mean()
     episodes = episode_metrics(stats, rec, actor.env.config.motion.forward_m)
     metrics.update({k.replace("train/", "dagger/"): v for k, v in episodes.items()})
-    return state.replace(update=state.update + 1, key=key), actor.shard(carry), metrics
+    carry = DAggerCarry(rollout=actor.shard(rollout), streams=streams)
+    return state.replace(update=state.update + 1, key=key), carry, metrics

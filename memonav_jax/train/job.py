@@ -84,9 +84,11 @@ class Job:
         self.env = world.make_env(cfg)
         try:
             self.mesh = parallel.make_mesh(cfg.run.devices)
-            for stage, num_envs in (("bc", cfg.bc.num_envs), ("dagger", cfg.dagger.num_envs), ("ppo", cfg.ppo.num_envs)):
-                if stage in cfg.run.stages:
-                    parallel.check_divisible(num_envs, self.mesh, f"{stage}.num_envs")
+            env_counts = (("bc.num_envs", cfg.bc.num_envs), ("dagger.num_envs", cfg.dagger.num_envs),
+                          ("dagger.rehearsal_envs", cfg.dagger.rehearsal_envs), ("ppo.num_envs", cfg.ppo.num_envs))
+            for key, num_envs in env_counts:
+                if key.split(".")[0] in cfg.run.stages and num_envs:
+                    parallel.check_divisible(num_envs, self.mesh, key)
         except ValueError as exc:
             raise configlib.ConfigError(str(exc)) from None
         self.actor = Actor(self.env, cfg.agent, mesh=self.mesh if self.mesh.size > 1 else None)
@@ -369,12 +371,14 @@ def stage_functions(job: Job, stage: str) -> StageFunctions:
             new_carry=jax.jit(lambda p, r: bc.initial_streams(actor, scfg, p, jax.random.fold_in(carry_key, r))),
             probe=jax.jit(lambda p, s, k: bc.clip_ce(actor, scfg, p, s, k)))
     actor = job.actor_for(scfg.noise)
-    module = dagger if stage == "dagger" else ppo
-    optimizer = dagger.dagger_optimizer(scfg) if stage == "dagger" else ppo.ppo_optimizer(scfg)
-    update_fn = module.dagger_update if stage == "dagger" else module.ppo_update
+    if stage == "dagger":
+        return StageFunctions(
+            optimizer=dagger.dagger_optimizer(scfg), state_key=state_key,
+            update=jax.jit(lambda p, s, c: dagger.dagger_update(actor, scfg, p, s, c)),
+            new_carry=jax.jit(lambda p, r: dagger.initial_carry(actor, scfg, p, jax.random.fold_in(carry_key, r))))
     return StageFunctions(
-        optimizer=optimizer, state_key=state_key,
-        update=jax.jit(lambda p, s, c: update_fn(actor, scfg, p, s, c)),
+        optimizer=ppo.ppo_optimizer(scfg), state_key=state_key,
+        update=jax.jit(lambda p, s, c: ppo.ppo_update(actor, scfg, p, s, c)),
         new_carry=jax.jit(lambda p, r: actor.initial_carry(p, jax.random.fold_in(carry_key, r), scfg.num_envs)))
 
 

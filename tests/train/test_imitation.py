@@ -271,10 +271,52 @@ def test_value_clip_zero_is_the_plain_squared_error_and_expert_weight_decays():
     assert float(losses.decayed(0.5, 0, 100)) == 0.5
 
 
+REHEARSING = ("run.stages=[dagger]", "dagger.updates=3", "eval.every=0", "dagger.rehearsal_envs=2")
+
+
 @pytest.mark.slow
 def test_dagger_resume_is_exact(tmp_path):
-    cfg = tiny_config("run.stages=[dagger]", "dagger.updates=3", "eval.every=0")
+    """With rehearsal on, so the expert streams are restored with the learner's envs."""
+    cfg = tiny_config(*REHEARSING)
     full, _ = job_lib.run(cfg, tmp_path / "full", tensorboard=False)
     assert job_lib.run(cfg, tmp_path / "cut", tensorboard=False, stop_after=2) is None  # stops inside DAgger
     resumed, _ = job_lib.run(cfg, tmp_path / "cut", resume=True, tensorboard=False)
     assert_trees_equal(resumed, full)
+
+
+@pytest.mark.slow
+def test_rehearsal_adds_bcs_loss_on_the_next_clip_of_the_expert_streams(setup, tmp_path):
+    cfg = tiny_config(*REHEARSING)
+    job = job_lib.Job(cfg, tmp_path, tensorboard=False, quiet=True)
+    try:
+        fns, params = job.functions("dagger"), job.first_pool("dagger")
+        actor = job.actor_for(cfg.dagger.noise)
+    finally:
+        job.logger.close()
+    carry = fns.new_carry(params, 0)
+    assert carry.rollout.env_state.done.shape == (cfg.dagger.num_envs,)
+    assert carry.streams.done.shape == (cfg.dagger.rehearsal_envs,)
+    state = new_train_state(setup.variables, setup.loc, fns.optimizer, fns.state_key)
+    _, moved, metrics = fns.update(params, state, carry)
+
+    streams, clip, _ = imitation.expert_clip(actor, setup.loc, params, carry.streams, cfg.dagger.rollout_len)
+    assert_trees_equal(moved.streams, streams)  # the streams go on where their clip ended
+    start = policy.initial_agent_state(cfg.agent, cfg.dagger.rehearsal_envs)
+    seen = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats,
+                                                               actor.observation(carry.rollout.env_state)))
+    k_loss = jax.random.split(state.key, 3)[2]
+    _, parts = bc.bc_loss(state.params, seen, actor, cfg.dagger, params, start, clip,
+                          jax.random.fold_in(k_loss, dagger.REHEARSAL_KEY_ID))
+    np.testing.assert_allclose(metrics["dagger/rehearsal/action_ce"], parts["action_ce"], rtol=1e-4)
+    np.testing.assert_allclose(metrics["dagger/rehearsal/accuracy"], parts["accuracy"])
+    assert "dagger/action_ce" in metrics and "dagger/success" in metrics  # the on-policy part is still there
+
+
+def test_rehearsal_counts_its_env_steps_and_refuses_negative_sizes():
+    from memonav_jax.config import env_steps_per_update
+
+    cfg = tiny_config("dagger.rehearsal_envs=4")
+    assert env_steps_per_update(cfg, "dagger") == (cfg.dagger.num_envs + 4) * cfg.dagger.rollout_len
+    for key in ("rehearsal_envs", "rehearsal_coef"):
+        with pytest.raises(ConfigError, match=f"dagger.{key}"):
+            tiny_config(f"dagger.{key}=-1")
