@@ -299,14 +299,20 @@ def test_rehearsal_adds_bcs_loss_on_the_next_clip_of_the_expert_streams(setup, t
     state = new_train_state(setup.variables, setup.loc, fns.optimizer, fns.state_key)
     _, moved, metrics = fns.update(params, state, carry)
 
-    streams, clip, _ = imitation.expert_clip(actor, setup.loc, params, carry.streams, cfg.dagger.rollout_len)
+    @jax.jit
+    def by_hand(state, carry):
+        """The streams' next clip and BC's loss on it, with the update's input stats and key."""
+        streams, clip, _ = imitation.expert_clip(actor, setup.loc, params, carry.streams, cfg.dagger.rollout_len)
+        start = policy.initial_agent_state(cfg.agent, cfg.dagger.rehearsal_envs)
+        seen = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats,
+                                                                   actor.observation(carry.rollout.env_state)))
+        k_loss = jax.random.split(state.key, 3)[2]
+        _, parts = bc.bc_loss(state.params, seen, actor, cfg.dagger, params, start, clip,
+                              jax.random.fold_in(k_loss, dagger.REHEARSAL_KEY_ID))
+        return streams, parts
+
+    streams, parts = by_hand(state, carry)
     assert_trees_equal(moved.streams, streams)  # the streams go on where their clip ended
-    start = policy.initial_agent_state(cfg.agent, cfg.dagger.rehearsal_envs)
-    seen = state.replace(batch_stats=actor.updated_input_stats(state.batch_stats,
-                                                               actor.observation(carry.rollout.env_state)))
-    k_loss = jax.random.split(state.key, 3)[2]
-    _, parts = bc.bc_loss(state.params, seen, actor, cfg.dagger, params, start, clip,
-                          jax.random.fold_in(k_loss, dagger.REHEARSAL_KEY_ID))
     np.testing.assert_allclose(metrics["dagger/rehearsal/action_ce"], parts["action_ce"], rtol=1e-4)
     np.testing.assert_allclose(metrics["dagger/rehearsal/accuracy"], parts["accuracy"])
     assert "dagger/action_ce" in metrics and "dagger/success" in metrics  # the on-policy part is still there
