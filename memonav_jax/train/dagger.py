@@ -43,14 +43,18 @@ class DAggerCarry:
     streams: NavState | None = None
 
 
+def rehearsal_streams(actor: Actor, cfg: DAggerConfig, env_params: EnvParams, key) -> NavState | None:
+    """`rehearsal_envs` expert streams at random phases (up to one clip); None without rehearsal."""
+    if not cfg.rehearsal_envs:
+        return None
+    return imitation.warm_start(actor, env_params, jax.random.fold_in(key, REHEARSAL_KEY_ID), cfg.rehearsal_envs,
+                                cfg.rollout_len)
+
+
 def initial_carry(actor: Actor, cfg: DAggerConfig, env_params: EnvParams, key) -> DAggerCarry:
-    """The learner's `num_envs` fresh envs and, with rehearsal, `rehearsal_envs` expert streams at
-    random phases (up to one clip)."""
-    streams = None
-    if cfg.rehearsal_envs:
-        streams = imitation.warm_start(actor, env_params, jax.random.fold_in(key, REHEARSAL_KEY_ID),
-                                       cfg.rehearsal_envs, cfg.rollout_len)
-    return DAggerCarry(rollout=actor.initial_carry(env_params, key, cfg.num_envs), streams=streams)
+    """The learner's `num_envs` fresh envs and, with rehearsal, its expert streams."""
+    return DAggerCarry(rollout=actor.initial_carry(env_params, key, cfg.num_envs),
+                       streams=rehearsal_streams(actor, cfg, env_params, key))
 
 
 def dagger_optimizer(cfg: DAggerConfig) -> optax.GradientTransformation:

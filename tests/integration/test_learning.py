@@ -106,7 +106,9 @@ def train_dagger(cfg, actor, params, state, updates: int = DAGGER_UPDATES, log=N
     """`updates` DAgger updates from the BC policy (fresh optimizer) -> (state, last metrics)."""
     state = new_train_state(state.variables, state.loc_variables, dagger.dagger_optimizer(cfg.dagger),
                             jax.random.PRNGKey(4))
-    carry = dagger.DAggerCarry(rollout=initial_carry(actor, params, jax.random.PRNGKey(5), cfg.dagger.num_envs))
+    streams = jax.jit(lambda k: dagger.rehearsal_streams(actor, cfg.dagger, params, k))(jax.random.PRNGKey(5))
+    carry = dagger.DAggerCarry(rollout=initial_carry(actor, params, jax.random.PRNGKey(5), cfg.dagger.num_envs),
+                               streams=streams)
     dagger_step = jax.jit(lambda s, c: dagger.dagger_update(actor, cfg.dagger, params, s, c))
     for i in range(updates):
         state, carry, metrics = dagger_step(state, carry)
