@@ -120,16 +120,13 @@ def git_commit() -> str:
 
 
 def env_steps_of(run_dir: Path) -> int:
-    """Env-steps a finished run trained on, from its resolved config (BC, DAgger, PPO stages)."""
-    from memonav_jax.config import load_config
+    """Env-steps a finished run trained on, from its resolved config: every stage's updates times
+    its env-steps per update (DAgger's rehearsal streams included), as the job's plan counts them."""
+    from memonav_jax.config import env_steps_per_update, load_config, stage_lengths
 
     cfg = load_config(str(run_dir / "config.yaml"))
-    per_update = {"bc": cfg.bc.num_envs * cfg.bc.clip_len, "ppo": cfg.ppo.num_envs * cfg.ppo.rollout_len}
-    updates = {"bc": cfg.bc.updates, "ppo": cfg.ppo.updates}
-    if hasattr(cfg, "dagger"):
-        per_update["dagger"] = cfg.dagger.num_envs * cfg.dagger.rollout_len
-        updates["dagger"] = cfg.dagger.updates
-    return int(sum(per_update[s] * updates[s] for s in cfg.run.stages if s in per_update))
+    lengths = stage_lengths(cfg)
+    return int(sum(lengths[s] * (env_steps_per_update(cfg, s) or 0) for s in cfg.run.stages))
 
 
 def run_finished(run_dir: Path) -> bool:

@@ -84,6 +84,18 @@ def test_runs_what_is_missing_and_nothing_twice(tmp_path):
     assert again.kinds() == ["memonav_jax.evaluate"]
 
 
+def test_the_env_step_budget_counts_daggers_rehearsal_streams(tmp_path):
+    exp = compare.Experiment(config="configs/quick.yaml", out=tmp_path / "cmp",
+                             overrides=("run.stages=[bc,dagger,ppo]", "bc.updates=3", "dagger.updates=2",
+                                        "dagger.num_envs=4", "dagger.rollout_len=8", "dagger.rehearsal_envs=2"))
+    run(exp, ["memonav"], ["test_1goal_hard"], FakeRunner())
+    cfg = load_config(str(exp.run_dir("memonav") / "config.yaml"))
+    by_hand = (cfg.bc.num_envs * cfg.bc.clip_len * 3 + (4 + 2) * 8 * 2
+               + cfg.ppo.num_envs * cfg.ppo.rollout_len * cfg.ppo.updates)
+    record = json.loads(exp.result_path("memonav", "test_1goal_hard").read_text())
+    assert record["training"]["env_steps"] == by_hand
+
+
 def test_an_unfinished_run_is_resumed_and_an_empty_checkpoint_folder_starts_afresh(tmp_path):
     exp = experiment(tmp_path)
     (exp.run_dir("vgm") / "checkpoints").mkdir(parents=True)  # a first start that failed before saving
