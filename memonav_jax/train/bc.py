@@ -76,11 +76,14 @@ def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig | DAggerConfi
 
 
 def bearing_term(parts: dict, actor: Actor, env_params: EnvParams, records, out, coef: float):
-    """coef · the bearing loss of a segment (T, B), logged in parts["bearing"]; 0 when coef is 0."""
-    if coef == 0:
+    """coef · the bearing loss of a segment (T, B).  With the agent's bearing head the loss is logged in
+    parts["bearing"] even at coef 0 (then it adds no gradient), so how well the policy's state tells
+    the path's direction is measured on every segment; 0 without the head or at coef 0."""
+    if not actor.cfg.bearing_head:
         return 0.0
-    parts["bearing"] = losses.bearing_loss(out.bearing, imitation.segment_bearing(actor, env_params, records))
-    return coef * parts["bearing"]
+    loss = losses.bearing_loss(out.bearing, imitation.segment_bearing(actor, env_params, records))
+    parts["bearing"] = loss
+    return coef * loss if coef else 0.0
 
 
 def initial_streams(actor: Actor, cfg: BCConfig, env_params: EnvParams, key) -> NavState:

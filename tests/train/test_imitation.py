@@ -156,6 +156,22 @@ def test_previous_action_dropout_reaches_bc_and_the_change_accuracy_is_logged(se
     assert 0.0 < float(kept["change_share"]) < 1.0 and 0.0 <= float(kept["acc/change"]) <= 1.0
 
 
+def test_the_bearing_loss_is_logged_at_coef_zero_and_adds_only_with_its_coef(monkeypatch):
+    offset = jnp.array([[0.0, np.pi / 2], [np.pi, -np.pi / 2]])  # (T, B) the path's direction, radians
+    monkeypatch.setattr(bc.imitation, "segment_bearing", lambda actor, env_params, records: offset)
+    predicted = jnp.array([[[1.0, 0.0], [0.0, 0.0]], [[0.0, 1.0], [0.5, -0.5]]])  # (T, B, 2) cos, sin
+    by_hand = np.mean([0.0, 1.0, 1.0 + 1.0, 0.25 + 0.25])  # squared error to (cos, sin) of each offset
+    with_head, without = (SimpleNamespace(cfg=SimpleNamespace(bearing_head=h)) for h in (True, False))
+    out = SimpleNamespace(bearing=predicted)
+    for coef, added in ((0.0, 0.0), (2.0, 2.0 * by_hand)):
+        parts = {}
+        term = bc.bearing_term(parts, with_head, None, None, out, coef)
+        np.testing.assert_allclose(float(parts["bearing"]), by_hand, rtol=1e-6)
+        np.testing.assert_allclose(float(term), added, rtol=1e-6)
+    parts = {}
+    assert bc.bearing_term(parts, without, None, None, out, 2.0) == 0.0 and parts == {}
+
+
 @pytest.mark.parametrize("section", ["bc", "dagger"])
 @pytest.mark.parametrize("rate", ["-0.1", "1.0"])
 def test_a_previous_action_dropout_outside_0_1_is_refused_with_its_key(section, rate):
