@@ -58,6 +58,9 @@ class AgentConfig:
                       (`acting.replay.replay_mode`); "scan": always the step-by-step replay.
     goal_match:       beyond the paper: the policy also gets the F_loc cosine similarity of the
                       current view and of each memory node to the goal (map-based variants only).
+    goal_in_fusion:   beyond the paper: e_goal itself is one more input of the policy-fusion MLP
+                      ([f_cur, f_goal, e_cur, e_goal]), so the policy can compare the goal's
+                      embedding with the current one directly (map-based variants only).
     bearing_head:     beyond the paper, training only: an auxiliary head on the LSTM output that
                       predicts (cos, sin) of the shortest path's direction relative to the agent's
                       heading (`geodesic.best_heading_offset`); trained where a stage's
@@ -93,6 +96,7 @@ class AgentConfig:
     compute_dtype: ComputeDtype = "float32"
     replay: ReplayChoice = "auto"
     goal_match: bool = False
+    goal_in_fusion: bool = False
     bearing_head: bool = False
 
     def __post_init__(self):
@@ -188,6 +192,9 @@ def _check_consistency(cfg: AgentConfig) -> None:
     if cfg.variant == "cnnlstm" and cfg.goal_match:
         raise ValueError("agent.goal_match=true needs a map (its inputs are node-to-goal similarities): "
                          "use agent.variant='memonav' or 'vgm', or drop agent.goal_match for cnnlstm.")
+    if cfg.variant == "cnnlstm" and cfg.goal_in_fusion:
+        raise ValueError("agent.goal_in_fusion=true is for the map-based variants (the CNN-LSTM's input already "
+                         "holds e_goal): use agent.variant='memonav' or 'vgm', or drop agent.goal_in_fusion.")
 
 
 _VARIANT_PRESETS: dict[str, dict[str, Any]] = {

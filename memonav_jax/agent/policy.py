@@ -44,6 +44,9 @@ Departures from the paper / reference code, with reasons:
   slots not retained) is one more input column of the goal-fusion MLP of each node, and s_cur =
   cos(F_loc(current), F_loc(goal)) one more input of the policy-fusion MLP; the goal's F_loc
   embedding comes as obs.goal_loc.  Off, the parameter tree is the paper model's.
+- goal_in_fusion (beyond the paper, off in the paper's configs): the policy-fusion MLP reads
+  [f_cur, f_goal, e_cur, e_goal] (4D), so the goal's embedding meets the current one directly, as
+  in F_vis's direction pretraining, instead of only through the node fusion and the decoders.
 - The action is not sampled here: the caller samples from `logits` and stores the executed action
   with `state.replace(prev_action=action)` (teacher forcing feeds the expert's action instead).
 """
@@ -331,7 +334,8 @@ class MemoNavNet(nn.Module):
         f_goal, goal_attention = self.goal_decoder(e_goal, keys, key_mask, train)
         f_cur, _ = self.cur_decoder(e_cur, keys, key_mask, train)
         goal_attention = goal_attention[:, 1:] if self.cfg.ltm_is_key else goal_attention
-        x = self.fusion(jnp.concatenate([f_cur, f_goal, e_cur], axis=-1), scalars=s_cur)
+        fused = [f_cur, f_goal, e_cur] + ([e_goal] if self.cfg.goal_in_fusion else [])
+        x = self.fusion(jnp.concatenate(fused, axis=-1), scalars=s_cur)
         return MapFeatures(x=x, f_cur=f_cur, f_goal=f_goal, goal_attention=goal_attention.astype(jnp.float32),
                            ltm_out=ltm_out.astype(jnp.float32))
 

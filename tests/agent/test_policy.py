@@ -573,6 +573,41 @@ def test_goal_match_off_keeps_the_paper_parameter_tree():
                      "['params']['fusion']['dense0']['kernel']": ((3 * d, 2 * d), (3 * d + 1, 2 * d))}
 
 
+def test_goal_in_fusion_grows_only_the_fusion_input_and_is_refused_for_cnnlstm():
+    shapes = lambda cfg: jax.tree_util.tree_map(
+        lambda x: x.shape, jax.eval_shape(lambda k: policy.init_params(cfg, k, OBS), jax.random.PRNGKey(0)))
+    d = SMALL["embed_dim"]
+    paper, fused = shapes(small("memonav")), shapes(small("memonav", goal_in_fusion=True))
+    grown = {jax.tree_util.keystr(path): (a, b) for (path, a), b in zip(
+        jax.tree_util.tree_leaves_with_path(paper, is_leaf=lambda x: isinstance(x, tuple)),
+        jax.tree_util.tree_leaves(fused, is_leaf=lambda x: isinstance(x, tuple))) if a != b}
+    assert grown == {"['params']['fusion']['dense0']['kernel']": ((3 * d, 2 * d), (4 * d, 2 * d))}
+    with pytest.raises(ValueError, match="goal_in_fusion"):
+        small("cnnlstm", goal_in_fusion=True)
+
+
+def test_goal_in_fusion_reads_e_goal_through_the_fusion_rows_it_adds():
+    """With the fusion kernel's e_goal rows zeroed the output is the paper model's on the same weights."""
+    cfg, d = small("memonav", goal_in_fusion=True), SMALL["embed_dim"]
+    variables, state, obs = variables_of(cfg), filled_state(cfg, 3), random_obs(5)
+    loc = jnp.asarray(random_units(6, (B, cfg.embed_dim)))
+
+    def logits(config, variables):
+        return policy.MemoNavNet(config).apply(variables, obs, state, jnp.zeros(B, bool), forgetting=True,
+                                               loc_embedding=loc, rngs={"ltm": jax.random.PRNGKey(0)})[0].logits
+
+    def with_kernel(kernel):
+        params = {**variables["params"], "fusion": {**variables["params"]["fusion"],
+                                                    "dense0": {**variables["params"]["fusion"]["dense0"],
+                                                               "kernel": kernel}}}
+        return {**variables, "params": params}
+
+    kernel = variables["params"]["fusion"]["dense0"]["kernel"]
+    zeroed = logits(cfg, with_kernel(kernel.at[3 * d:].set(0.0)))
+    np.testing.assert_allclose(zeroed, logits(small("memonav"), with_kernel(kernel[:3 * d])), rtol=1e-5, atol=1e-6)
+    assert float(jnp.abs(logits(cfg, variables) - zeroed).max()) > 1e-4
+
+
 def test_goal_match_is_refused_for_cnnlstm_and_needs_goal_loc():
     with pytest.raises(ValueError, match="goal_match"):
         small("cnnlstm", goal_match=True)
