@@ -100,7 +100,7 @@ def plot(rows: list[dict], metrics: list[str], out: Path, layout: dict[str, tupl
             ax.legend(fontsize=7, ncol=2)
         ax.set_ylabel(title, fontsize=8)
         ax.grid(alpha=0.3)
-    axes[-1, 0].set_xlabel("env-steps (millions, BC + PPO)")
+    axes[-1, 0].set_xlabel("env-steps (millions, every stage with envs)")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
