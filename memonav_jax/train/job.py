@@ -51,6 +51,19 @@ POOL_PURPOSE = {"bc": 2, "ppo": 3, "dagger": 5}  # seeds the stages' pool rounds
 POLICY_STAGES = ("bc", "dagger", "ppo")
 
 
+def resume_changes(saved: dict, cfg: Config, stage: str) -> set[str]:
+    """Dotted keys in which `cfg` changes the config a checkpoint was written with (`saved`, a nested
+    dict) beyond what a run resumed inside `stage` may change.  `saved` is read at today's code, so a
+    key added since the checkpoint takes its default and is no change; a saved config that no longer
+    loads raises CheckpointError naming why."""
+    try:
+        saved = configlib.to_dict(configlib.from_dict(Config, saved))
+    except configlib.ConfigError as exc:
+        raise CheckpointError(f"the checkpoint's config does not load at this version ({exc}); start a new "
+                              "run directory") from None
+    return configlib.changed_keys(saved, configlib.to_dict(cfg)) - resumable_keys(cfg, stage)
+
+
 def resumable_keys(cfg: Config, stage: str) -> frozenset[str]:
     """Config keys a run resumed inside `stage` may change: the lengths of that stage and the
     later ones (earlier lengths fix the global step numbering), and logging/checkpoint cadence."""
@@ -121,7 +134,7 @@ class Job:
         meta = self.checkpoints.read_meta()
         saved = meta.get("config")
         if saved is not None:
-            changed = configlib.changed_keys(saved, configlib.to_dict(self.cfg)) - resumable_keys(self.cfg, meta["stage"])
+            changed = resume_changes(saved, self.cfg, meta["stage"])
             if changed:
                 raise CheckpointError(
                     f"the checkpoint was written with another config ({', '.join(sorted(changed))} differ); resume "

@@ -417,3 +417,19 @@ def test_ppo_pool_goal_panoramas_are_column_rolled_per_goal_when_asked(tmp_path,
             shifts[p, k] = matching[0]
     assert not np.array_equal(rgb, base_rgb)
     assert len(np.unique(shifts)) > 1  # each goal its own shift, not one roll for the pool
+
+
+def test_a_checkpoint_written_before_a_key_existed_resumes_and_real_changes_are_named():
+    from memonav_jax import configlib
+    from memonav_jax.config import load_config
+
+    cfg = load_config("configs/quick.yaml")
+    older = configlib.to_dict(cfg)
+    del older["agent"]["goal_in_fusion"], older["dagger"]["rehearsal_envs"]  # keys added since, at their defaults
+    assert job_lib.resume_changes(older, cfg, "bc") == set()
+    older["agent"]["hidden"] += 1
+    older["bc"]["updates"] += 7  # the current stage's length may change
+    assert job_lib.resume_changes(older, cfg, "bc") == {"agent.hidden"}
+    older["agent"]["no_such_key"] = 1
+    with pytest.raises(CheckpointError, match="no_such_key"):
+        job_lib.resume_changes(older, cfg, "bc")
