@@ -23,7 +23,8 @@ from memonav_jax.checkpoint import CheckpointError
 
 TREE_FILE, META_FILE = "encoders.msgpack", "encoders.json"
 # the keys compare.py varies between models; none of them reaches either pretraining
-MODEL_KEYS = frozenset({"agent.variant", "agent.graph", "agent.ltm", "agent.forgetting", "agent.goal_match"})
+MODEL_KEYS = frozenset({"agent.variant", "agent.graph", "agent.ltm", "agent.forgetting", "agent.goal_match",
+                        "agent.goal_in_fusion"})
 VISUAL = "visual_encoder"
 
 
@@ -59,6 +60,13 @@ def require(source: str | Path) -> Path:
     return source
 
 
+def at_this_version(saved: dict) -> dict:
+    """A saved nested config dict read at today's code: a key added since takes its default."""
+    from memonav_jax.config import Config
+
+    return configlib.to_dict(configlib.from_dict(Config, saved))
+
+
 def load(source: str | Path, config: dict, ignored: frozenset[str], variables: dict,
          loc_variables: dict) -> tuple[dict, dict, dict]:
     """(policy variables with the source's F_vis, the source's F_loc variables, vis_pretrain's scores).
@@ -70,8 +78,8 @@ def load(source: str | Path, config: dict, ignored: frozenset[str], variables: d
     meta_path, tree_path = source / META_FILE, source / TREE_FILE
     try:
         meta = json.loads(meta_path.read_text())
-        differing = sorted(configlib.changed_keys(meta["config"], config) - MODEL_KEYS - ignored)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+        differing = sorted(configlib.changed_keys(at_this_version(meta["config"]), config) - MODEL_KEYS - ignored)
+    except (OSError, ValueError, KeyError, TypeError, configlib.ConfigError) as exc:
         raise CheckpointError(f"run.encoders_from: {meta_path} is unreadable ({exc}); delete that run's "
                               f"{TREE_FILE} and {META_FILE} and pretrain again") from exc
     if differing:

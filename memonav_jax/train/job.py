@@ -57,7 +57,7 @@ def resume_changes(saved: dict, cfg: Config, stage: str) -> set[str]:
     key added since the checkpoint takes its default and is no change; a saved config that no longer
     loads raises CheckpointError naming why."""
     try:
-        saved = configlib.to_dict(configlib.from_dict(Config, saved))
+        saved = encoders.at_this_version(saved)
     except configlib.ConfigError as exc:
         raise CheckpointError(f"the checkpoint's config does not load at this version ({exc}); start a new "
                               "run directory") from None

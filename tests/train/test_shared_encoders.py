@@ -36,6 +36,16 @@ def test_load_gives_the_source_encoders_and_keeps_the_rest(tmp_path):
     assert metrics == {"vis_pretrain/loss": 0.5}
 
 
+def test_a_source_saved_before_a_key_existed_is_read_with_that_keys_default(tmp_path):
+    config = configlib.to_dict(tiny_config())
+    older = json.loads(json.dumps(config))
+    del older["dagger"]["rehearsal_envs"]  # a key added since, at its default
+    source_vars, source_loc = toy_variables(2.0)
+    encoders.save(tmp_path, older, source_vars, source_loc, {})
+    variables, _, _ = encoders.load(tmp_path, config, job_lib.BOOKKEEPING_KEYS, *toy_variables(0.0))
+    assert_trees_equal(variables["params"]["visual_encoder"], source_vars["params"]["visual_encoder"])
+
+
 def test_load_refuses_other_pretraining_missing_files_and_corruption(tmp_path):
     config = configlib.to_dict(tiny_config())
     encoders.save(tmp_path, config, *toy_variables(), {})
