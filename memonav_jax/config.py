@@ -323,6 +323,17 @@ class Config:
             if getattr(self, stage).bearing_coef > 0 and not self.agent.bearing_head:
                 raise ValueError(f"{stage}.bearing_coef > 0 trains the bearing head: set agent.bearing_head=true "
                                  f"(or {stage}.bearing_coef=0)")
+        if self.agent.direction_input:
+            self._check_direction_input()
+
+    def _check_direction_input(self):
+        if not self.vis_pretrain.steps and not self.run.encoders_from:
+            raise ValueError("agent.direction_input=true reads the head that F_vis's direction pretraining fits: "
+                             "set vis_pretrain.steps > 0 (or run.encoders_from a run that did), or drop "
+                             "agent.direction_input")
+        if self.agent.direction_width != self.vis_pretrain.head_width:
+            raise ValueError(f"agent.direction_width ({self.agent.direction_width}) is the width of the head that "
+                             f"vis_pretrain fits: set it equal to vis_pretrain.head_width ({self.vis_pretrain.head_width})")
 
 
 # keys a run may change when resumed, and that are not part of what it trains (its recipe)

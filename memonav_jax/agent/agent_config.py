@@ -61,6 +61,10 @@ class AgentConfig:
     goal_in_fusion:   beyond the paper: e_goal itself is one more input of the policy-fusion MLP
                       ([f_cur, f_goal, e_cur, e_goal]), so the policy can compare the goal's
                       embedding with the current one directly (map-based variants only).
+    direction_input:  beyond the paper: the policy keeps the direction head of F_vis's pretraining
+                      (frozen; `vis_pretrain`) and reads its (cos, sin) of the path's direction as
+                      two more policy-fusion inputs (map-based variants only).
+    direction_width:  that head's hidden width (equal to vis_pretrain.head_width).
     bearing_head:     beyond the paper, training only: an auxiliary head on the LSTM output that
                       predicts (cos, sin) of the shortest path's direction relative to the agent's
                       heading (`geodesic.best_heading_offset`); trained where a stage's
@@ -97,13 +101,15 @@ class AgentConfig:
     replay: ReplayChoice = "auto"
     goal_match: bool = False
     goal_in_fusion: bool = False
+    direction_input: bool = False
+    direction_width: int = 64
     bearing_head: bool = False
 
     def __post_init__(self):
         configlib.check_choices(self, "agent")
         for name in ("capacity", "embed_dim", "hidden", "lstm_layers", "action_embed",
                      "num_actions", "vis_base_width", "loc_base_width", "heads", "ffn",
-                     "graph_layers", "max_degree", "time_table", "frames"):
+                     "graph_layers", "max_degree", "time_table", "frames", "direction_width"):
             _check_positive_int(name, getattr(self, name))
         _check_consistency(self)
 
@@ -195,6 +201,9 @@ def _check_consistency(cfg: AgentConfig) -> None:
     if cfg.variant == "cnnlstm" and cfg.goal_in_fusion:
         raise ValueError("agent.goal_in_fusion=true is for the map-based variants (the CNN-LSTM's input already "
                          "holds e_goal): use agent.variant='memonav' or 'vgm', or drop agent.goal_in_fusion.")
+    if cfg.variant == "cnnlstm" and cfg.direction_input:
+        raise ValueError("agent.direction_input=true is for the map-based variants (it adds policy-fusion inputs): "
+                         "use agent.variant='memonav' or 'vgm', or drop agent.direction_input.")
 
 
 _VARIANT_PRESETS: dict[str, dict[str, Any]] = {

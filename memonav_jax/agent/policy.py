@@ -47,6 +47,11 @@ Departures from the paper / reference code, with reasons:
 - goal_in_fusion (beyond the paper, off in the paper's configs): the policy-fusion MLP reads
   [f_cur, f_goal, e_cur, e_goal] (4D), so the goal's embedding meets the current one directly, as
   in F_vis's direction pretraining, instead of only through the node fusion and the decoders.
+- direction_input (beyond the paper, off in the paper's configs): the direction head of F_vis's
+  pretraining (`direction_head.DirectionHead`, copied in by the job, frozen) reads [e_cur, e_goal],
+  and its (cos, sin) of the path's direction are two more input columns of the policy-fusion MLP
+  (at unit scale, as goal_match's s_cur).  The head was fitted at random reachable poses, the
+  states the learner reaches on its own, where the policy's state alone does not hold the direction.
 - The action is not sampled here: the caller samples from `logits` and stores the executed action
   with `state.replace(prev_action=action)` (teacher forcing feeds the expert's action instead).
 """
@@ -64,6 +69,7 @@ from memonav_jax.agent import memory as graph_memory
 from memonav_jax.agent import observation
 from memonav_jax.agent.agent_config import AgentConfig
 from memonav_jax.agent.decoders import AttentionDecoder, Projection
+from memonav_jax.agent.direction_head import DirectionHead
 from memonav_jax.agent.encoders import VisualEncoder
 from memonav_jax.agent.graph import GCN, GATv2, sinusoidal_time_encoding, split_global_node, with_global_node
 from memonav_jax.agent.memory import GraphMemory
@@ -252,6 +258,8 @@ class MemoNavNet(nn.Module):
         self.distance_head = MLP((dim, 1), dtype=dtype)
         if cfg.bearing_head:
             self.bearing_mlp = MLP((dim, 2), dtype=dtype)
+        if cfg.direction_input:
+            self.direction_head = DirectionHead(cfg.direction_width)
 
     def _make_graph(self, dtype):
         cfg = self.cfg
@@ -335,9 +343,18 @@ class MemoNavNet(nn.Module):
         f_cur, _ = self.cur_decoder(e_cur, keys, key_mask, train)
         goal_attention = goal_attention[:, 1:] if self.cfg.ltm_is_key else goal_attention
         fused = [f_cur, f_goal, e_cur] + ([e_goal] if self.cfg.goal_in_fusion else [])
-        x = self.fusion(jnp.concatenate(fused, axis=-1), scalars=s_cur)
+        scalars = [s for s in (s_cur, self.direction_estimate(e_cur, e_goal)) if s is not None]
+        x = self.fusion(jnp.concatenate(fused, axis=-1), scalars=jnp.concatenate(scalars, -1) if scalars else None)
         return MapFeatures(x=x, f_cur=f_cur, f_goal=f_goal, goal_attention=goal_attention.astype(jnp.float32),
                            ltm_out=ltm_out.astype(jnp.float32))
+
+    def direction_estimate(self, e_cur, e_goal):
+        """(B, 2) the frozen direction head's (cos, sin) of [e_cur, e_goal] (B, D) each, with no
+        gradient to the head or F_vis; None without agent.direction_input."""
+        if not self.cfg.direction_input:
+            return None
+        both = jnp.concatenate([e_cur, e_goal], axis=-1).astype(jnp.float32)
+        return jax.lax.stop_gradient(self.direction_head(jax.lax.stop_gradient(both)))
 
     def _working_memory(self, nodes, adjacency, mask, last_visit, ltm, episode_start, train):
         """Graph over retained nodes (+ LTM): -> (nodes_out (B, M, D), ltm_out (B, D))."""

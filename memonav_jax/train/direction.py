@@ -5,8 +5,9 @@ and is regressed to (cos, sin) of the shortest path's direction relative to the 
 (`geodesic.best_heading_offset`), at random reachable poses of random pool episodes, fresh every
 step.  Behaviour cloning alone sees the expert's own states, where the direction is mostly "ahead"
 and the previous action predicts the next: there F_vis learns little of where the goal lies
-(docs/RESULTS.md, "Learning on a trivial scene").  The head is dropped afterwards; only F_vis's
-parameters (and its input statistics) change.
+(docs/RESULTS.md, "Learning on a trivial scene").  Only F_vis's parameters (and its input
+statistics) change in the policy; the head is returned beside them, and the policy keeps it as an
+input with `agent.direction_input` (else it is dropped).
 
 With `near_coef > 0` the head also reads whether the goal lies within the env's success radius
 (a third output, a logit trained by binary cross-entropy), and `near_share` of each batch's poses
@@ -15,7 +16,6 @@ are drawn there, so that F_vis carries what STOP needs as well as where to turn.
 
 from __future__ import annotations
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,26 +24,13 @@ from flax import struct
 
 from memonav_jax.acting.actor import Actor
 from memonav_jax.agent import policy
+from memonav_jax.agent.direction_head import DirectionHead
 from memonav_jax.agent.observation import ImageObservation
 from memonav_jax.config import VisPretrainConfig
 from memonav_jax.env import geodesic
 from memonav_jax.env.navenv import EnvParams
 from memonav_jax.env.scenes.scene import GRID_CELL
 from memonav_jax.train import losses
-
-
-class DirectionHead(nn.Module):
-    """[e_cur, e_goal] (B, 2D) -> (B, outputs) through two ReLU layers of `width`: (cos, sin) of the
-    path's direction, and with outputs 3 the logit of "the goal is within the success radius"."""
-
-    width: int
-    outputs: int = 2
-
-    @nn.compact
-    def __call__(self, x):
-        for _ in range(2):
-            x = nn.relu(nn.Dense(self.width)(x))
-        return nn.Dense(self.outputs)(x)
 
 
 def head_outputs(cfg: VisPretrainConfig) -> int:
@@ -177,6 +164,15 @@ def direction_update(actor: Actor, cfg: VisPretrainConfig, env_params: EnvParams
     return DirectionState(variables, head, opt_state, state.step + 1, key), metrics
 
 
+def with_policy_head(variables: dict, head: dict) -> dict:
+    """The policy variables with the pretrained head as params["direction_head"] (what
+    `agent.direction_input` reads), its output layer cut to (cos, sin) when it has the near logit."""
+    params = jax.tree_util.tree_map(lambda x: x, head["params"])
+    last = f"Dense_{len(params) - 1}"
+    params[last] = {"kernel": params[last]["kernel"][:, :2], "bias": params[last]["bias"][:2]}
+    return {**variables, "params": {**variables["params"], "direction_head": params}}
+
+
 def within_45deg(pred: jnp.ndarray, offset: jnp.ndarray) -> jnp.ndarray:
     """The share of predictions (B, 2) (cos, sin) within 45° of the true directions offset (B,) radians."""
     error = jnp.abs(jnp.angle(jnp.exp(1j * (jnp.arctan2(pred[:, 1], pred[:, 0]) - offset))))
@@ -195,8 +191,8 @@ def held_out_scores(actor: Actor, cfg: VisPretrainConfig, state: DirectionState,
 
 
 def pretrain_direction(actor: Actor, cfg: VisPretrainConfig, env_params: EnvParams, variables: dict, key,
-                       log=None, held_out: EnvParams | None = None) -> dict:
-    """`cfg.steps` direction updates of the policy's F_vis -> the policy variables (head dropped).
+                       log=None, held_out: EnvParams | None = None) -> tuple[dict, dict]:
+    """`cfg.steps` direction updates of the policy's F_vis -> (the policy variables, the head's variables).
     log(step, metrics) is called every 100 steps and at the last, with `held_out_scores` on the
     episodes of `held_out` (the same views each time) when it is given."""
     state = new_state(actor, cfg, variables, key)
@@ -208,4 +204,4 @@ def pretrain_direction(actor: Actor, cfg: VisPretrainConfig, env_params: EnvPara
         if log is not None and (step % 100 == 0 or step == cfg.steps):
             metrics = {**metrics, **(score(held_out, state) if held_out is not None else {})}
             log(step, {k: float(v) for k, v in metrics.items()})
-    return state.variables
+    return state.variables, state.head

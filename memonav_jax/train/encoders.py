@@ -26,17 +26,20 @@ TREE_FILE, META_FILE = "encoders.msgpack", "encoders.json"
 MODEL_KEYS = frozenset({"agent.variant", "agent.graph", "agent.ltm", "agent.forgetting", "agent.goal_match",
                         "agent.goal_in_fusion"})
 VISUAL = "visual_encoder"
+# the policy modules that pretraining makes: F_vis, and its direction head where agent.direction_input keeps it
+PRETRAINED_PARTS = (VISUAL, "direction_head")
 
 
 def encoder_tree(variables: dict, loc_variables: dict) -> dict:
-    """{"loc_variables", "visual_encoder": {collection: F_vis's part of it}} of the policy variables."""
-    return {"loc_variables": loc_variables,
-            VISUAL: {name: tree[VISUAL] for name, tree in variables.items() if VISUAL in tree}}
+    """{"loc_variables", "visual_encoder": {collection: F_vis's part of it}, and "direction_head" likewise
+    where the policy has it} of the policy variables."""
+    parts = {part: {name: tree[part] for name, tree in variables.items() if part in tree} for part in PRETRAINED_PARTS}
+    return {"loc_variables": loc_variables, **{part: trees for part, trees in parts.items() if trees}}
 
 
 def with_encoders(variables: dict, tree: dict) -> dict:
-    """The policy variables with F_vis's parts replaced by those of `tree`."""
-    return {name: ({**coll, VISUAL: tree[VISUAL][name]} if name in tree[VISUAL] else coll)
+    """The policy variables with F_vis's parts (and the direction head's) replaced by those of `tree`."""
+    return {name: {**coll, **{part: tree[part][name] for part in PRETRAINED_PARTS if name in tree.get(part, {})}}
             for name, coll in variables.items()}
 
 

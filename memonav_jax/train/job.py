@@ -451,7 +451,7 @@ def run_vis_pretrain(job: Job, variables, env_params):
     """F_vis pretrained on the goal's direction (`train.direction`) on BC's first pool, before BC's
     first update; a resumed BC skips it (its checkpoints hold the result), and a BC restarted
     before its first checkpoint repeats it exactly (same key, same pool).
-    -> (policy variables, {"vis_pretrain/loss", "vis_pretrain/within_45deg" of its last step, the
+    -> (policy variables, with the head as params["direction_head"] under agent.direction_input, {"vis_pretrain/loss", "vis_pretrain/within_45deg" of its last step, the
     same on views of the val pool's episodes ("vis_pretrain/val_…"), "vis_pretrain/wall_s"}), the
     latter for BC's first record in metrics.jsonl."""
     vcfg = job.cfg.vis_pretrain
@@ -465,11 +465,13 @@ def run_vis_pretrain(job: Job, variables, env_params):
 
     t0 = time.perf_counter()
     try:
-        variables = direction.pretrain_direction(job.actor, vcfg, env_params, variables,
-                                                 jax.random.fold_in(job.key, VIS_PRETRAIN_KEY_ID), log=log,
-                                                 held_out=job.val_params())
+        variables, head = direction.pretrain_direction(job.actor, vcfg, env_params, variables,
+                                                       jax.random.fold_in(job.key, VIS_PRETRAIN_KEY_ID), log=log,
+                                                       held_out=job.val_params())
     finally:
         bar.close()
+    if job.cfg.agent.direction_input:
+        variables = direction.with_policy_head(variables, head)
     return variables, {**last, "vis_pretrain/wall_s": time.perf_counter() - t0}
 
 

@@ -15,6 +15,7 @@ from memonav_jax.agent import memory as mm
 from memonav_jax.agent import policy
 from memonav_jax.agent.agent_config import ABLATIONS, AgentConfig, ablation_config, variant_config
 from memonav_jax.agent.decoders import AttentionDecoder
+from memonav_jax.agent.direction_head import DirectionHead
 from memonav_jax.agent.encoders import VisualEncoder
 from memonav_jax.agent.graph import GATv2, sinusoidal_time_encoding, with_global_node
 from memonav_jax.agent.observation import ImageObservation, Panorama
@@ -674,3 +675,53 @@ def test_bearing_coef_needs_the_head_and_is_not_negative():
         load_config("configs/quick.yaml", ["dagger.bearing_coef=-1.0"])
     cfg = load_config("configs/quick.yaml", ["agent.bearing_head=true", "bc.bearing_coef=1.0"])
     assert cfg.agent.bearing_head and cfg.bc.bearing_coef == 1.0
+
+
+def test_direction_input_adds_the_head_and_two_fusion_rows_and_is_refused_for_cnnlstm():
+    shapes = lambda cfg: jax.tree_util.tree_map(
+        lambda x: x.shape, jax.eval_shape(lambda k: policy.init_params(cfg, k, OBS), jax.random.PRNGKey(0)))
+    d = SMALL["embed_dim"]
+    paper, directed = shapes(small("memonav")), shapes(small("memonav", direction_input=True, direction_width=8))
+    head = directed["params"].pop("direction_head")
+    assert jax.tree_util.tree_leaves(head, is_leaf=lambda x: isinstance(x, tuple)) == [
+        (8,), (2 * d, 8), (8,), (8, 8), (2,), (8, 2)]
+    assert directed["params"]["fusion"]["dense0"]["kernel"] == (3 * d + 2, 2 * d)
+    directed["params"]["fusion"]["dense0"]["kernel"] = (3 * d, 2 * d)
+    assert directed == paper
+    with pytest.raises(ValueError, match="direction_input"):
+        small("cnnlstm", direction_input=True)
+
+
+def test_direction_input_feeds_the_frozen_heads_cos_sin_through_its_fusion_rows():
+    """The head's output is the two added fusion columns: with their rows zeroed the logits are the
+    paper model's on the same weights; with them, the logits move with the head's output; and no
+    gradient reaches the head."""
+    cfg, d = small("memonav", direction_input=True, direction_width=8), SMALL["embed_dim"]
+    variables, state, obs = variables_of(cfg), filled_state(cfg, 3), random_obs(5)
+    net = policy.MemoNavNet(cfg)
+
+    def logits(config, variables):
+        return policy.MemoNavNet(config).apply(variables, obs, state, jnp.zeros(B, bool), forgetting=True,
+                                               rngs={"ltm": jax.random.PRNGKey(0)})[0].logits
+
+    def replaced(module, name, value):
+        params = {**variables["params"], module: {**variables["params"][module], name: value}}
+        return {**variables, "params": params}
+
+    fusion0 = variables["params"]["fusion"]["dense0"]
+    paper = {k: v for k, v in variables["params"].items() if k != "direction_head"}
+    paper["fusion"] = {**paper["fusion"], "dense0": {**fusion0, "kernel": fusion0["kernel"][:3 * d]}}
+    zeroed = replaced("fusion", "dense0", {**fusion0, "kernel": fusion0["kernel"].at[3 * d:].set(0.0)})
+    np.testing.assert_allclose(logits(cfg, zeroed), logits(small("memonav"), {**variables, "params": paper}),
+                               rtol=1e-5, atol=1e-6)
+    head = variables["params"]["direction_head"]
+    shifted = replaced("direction_head", "Dense_2", {**head["Dense_2"], "bias": head["Dense_2"]["bias"] + 1.0})
+    assert float(jnp.abs(logits(cfg, shifted) - logits(cfg, variables)).max()) > 1e-4
+
+    e_cur, e_goal = (jnp.asarray(random_units(k, (B, d))) for k in (7, 8))
+    estimate = net.apply(variables, e_cur, e_goal, method=policy.MemoNavNet.direction_estimate)
+    direct = DirectionHead(8).apply({"params": head}, jnp.concatenate([e_cur, e_goal], -1))
+    np.testing.assert_allclose(estimate, direct, rtol=1e-6)
+    grads = jax.grad(lambda p: logits(cfg, {**variables, "params": p}).sum())(variables["params"])
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree_util.tree_leaves(grads["direction_head"]))
+    assert float(jnp.abs(grads["fusion"]["dense0"]["kernel"][3 * d:]).max()) > 0.0

@@ -66,7 +66,7 @@ def recipe_setup(cfg, train_episodes: int = TRAIN_EPISODES, pretrain_steps: int 
     if cfg.vis_pretrain.steps:
         report = log and (lambda step, m: log(f"vis_pretrain {step}: loss {m['vis_pretrain/loss']:.3f}, "
                                               f"within 45° {m['vis_pretrain/within_45deg']:.2f}"))
-        variables = direction.pretrain_direction(actor, cfg.vis_pretrain, train_params, variables,
+        variables, _ = direction.pretrain_direction(actor, cfg.vis_pretrain, train_params, variables,
                                                  jax.random.PRNGKey(9), log=report)
     loc = pretrained_loc(cfg, actor, bank, job_lib.fresh_loc(actor, cfg, jax.random.PRNGKey(1)), pretrain_steps)
     state = new_train_state(variables, loc, bc.bc_optimizer(cfg.bc), jax.random.PRNGKey(2))

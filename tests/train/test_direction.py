@@ -12,6 +12,7 @@ import json
 from functools import partial
 from types import SimpleNamespace
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -132,20 +133,41 @@ def test_an_update_changes_f_vis_and_its_input_statistics_only(setup):
         assert changed == {"visual_encoder"}, collection
 
 
+def test_the_policy_head_is_the_pretrained_heads_cos_sin():
+    width, d = 8, 6
+    head = direction.DirectionHead(width, 3).init(jax.random.PRNGKey(0), jnp.zeros((1, 2 * d)))
+    variables = {"params": {"visual_encoder": {"w": jnp.ones(3)}}, "batch_stats": {}}
+    kept = direction.with_policy_head(variables, head)
+    assert kept["params"]["visual_encoder"] is variables["params"]["visual_encoder"] and "direction_head" not in variables["params"]
+    x = jax.random.normal(jax.random.PRNGKey(1), (5, 2 * d))
+    np.testing.assert_allclose(direction.DirectionHead(width).apply({"params": kept["params"]["direction_head"]}, x),
+                               direction.DirectionHead(width, 3).apply(head, x)[:, :2], rtol=1e-6)
+
+
+def test_direction_input_needs_the_pretraining_that_fits_its_head():
+    with pytest.raises(ValueError, match="vis_pretrain.steps > 0"):
+        tiny_config("agent.direction_input=true", "vis_pretrain.steps=0")
+    with pytest.raises(ValueError, match="vis_pretrain.head_width"):
+        tiny_config("agent.direction_input=true", "vis_pretrain.steps=2", "vis_pretrain.head_width=16")
+    assert tiny_config("agent.direction_input=true", *JOB[4:], "agent.direction_width=8").agent.direction_input
+
+
 @pytest.mark.slow  # compiles a BC update (the direction update and scores are cached by the tests above)
 def test_the_job_pretrains_f_vis_once_before_bc_and_not_on_resume(tmp_path, monkeypatch):
-    calls, real = [], direction.pretrain_direction
+    """... and with agent.direction_input the policy keeps the pretrained head, which BC leaves as it is."""
+    calls, heads, real = [], [], direction.pretrain_direction
 
     def spy(actor, vcfg, env_params, variables, key, log=None, held_out=None):
         calls.append(vcfg.steps)
-        out = real(actor, vcfg, env_params, variables, key, log, held_out)
+        out, head = real(actor, vcfg, env_params, variables, key, log, held_out)
+        heads.append(head)
         changed = jax.tree_util.tree_map(lambda a, b: bool(np.any(np.asarray(a) != np.asarray(b))),
                                          out["params"]["visual_encoder"], variables["params"]["visual_encoder"])
         assert any(jax.tree_util.tree_leaves(changed))
-        return out
+        return out, head
 
     monkeypatch.setattr(job_lib.direction, "pretrain_direction", spy)
-    cfg = tiny_config(*JOB)
+    cfg = tiny_config(*JOB, "agent.direction_input=true", "agent.direction_width=8")
     assert job_lib.run(cfg, tmp_path, tensorboard=False, stop_after=1) is None
     assert calls == [2]
     first = json.loads((tmp_path / "metrics.jsonl").read_text().splitlines()[0])  # BC's first record
@@ -155,6 +177,8 @@ def test_the_job_pretrains_f_vis_once_before_bc_and_not_on_resume(tmp_path, monk
     variables, _ = job_lib.run(cfg, tmp_path, resume=True, tensorboard=False)  # BC resumes from update 1
     assert calls == [2]
     assert_finite_tree(variables)
+    kept = direction.with_policy_head({"params": {}}, heads[0])["params"]["direction_head"]
+    chex.assert_trees_all_equal(variables["params"]["direction_head"], kept)
 
 
 @pytest.mark.slow
