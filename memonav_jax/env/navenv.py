@@ -41,6 +41,10 @@ class EnvConfig:
     max_steps: episode step limit.  success_distance: STOP within this geodesic distance of the
     current goal reaches it.  stuck_steps / stuck_tolerance: an episode ends after more than
     `stuck_steps` consecutive steps whose |Δ geodesic| < `stuck_tolerance` metres.
+    expert_forward_slack: the in-env expert (`expert_action`) goes forward whenever the move ahead
+    costs at most this many metres more than the best heading's (`geodesic.ExpertConfig`); the
+    default saves only turns that gain almost nothing, larger values (below the forward step) give
+    an expert that turns only once its heading is far off the path, e.g. 0.1 m: about 50°.
     """
 
     panorama: render.PanoramaConfig = render.PanoramaConfig()
@@ -54,6 +58,7 @@ class EnvConfig:
     success_reward: float = 10.0
     have_been_radius: float = 1.0
     have_been_recent: int = 10
+    expert_forward_slack: float = 0.01
 
     def __post_init__(self):
         for name in ("max_steps", "stuck_steps"):
@@ -61,6 +66,9 @@ class EnvConfig:
                 raise ValueError(f"env.{name} must be positive, got {getattr(self, name)}")
         if self.success_distance <= 0:
             raise ValueError(f"env.success_distance must be positive, got {self.success_distance}")
+        if not 0.0 <= self.expert_forward_slack < self.motion.forward_m:
+            raise ValueError(f"env.expert_forward_slack must lie in [0, env.motion.forward_m = {self.motion.forward_m}) "
+                             f"(a forward move must still bring the expert nearer), got {self.expert_forward_slack}")
 
 
 @struct.dataclass
@@ -305,8 +313,11 @@ class NavEnv:
         """The shortest-path follower's action at the current state (for behaviour cloning)."""
         ep = state.episode
         field = params.pool.fields[ep.episode, ep.goal_index].astype(jnp.float32)
-        cfg = geodesic.expert_for(self.config.success_distance) if expert_cfg is None else expert_cfg
-        return geodesic.expert_action(field, ep.pose, cfg)
+        return geodesic.expert_action(field, ep.pose, self.expert_config() if expert_cfg is None else expert_cfg)
+
+    def expert_config(self) -> geodesic.ExpertConfig:
+        """The in-env expert's settings: STOP by the success radius, forward by expert_forward_slack."""
+        return geodesic.expert_for(self.config.success_distance, forward_slack=self.config.expert_forward_slack)
 
 
 def build_params(env: NavEnv, bank: Scene, pool: EpisodePool, chunk: int = 256) -> EnvParams:

@@ -236,6 +236,23 @@ def test_expert_turns_converge_without_oscillating(open_field):
         assert not np.any(np.asarray(switched))
 
 
+def test_a_forward_tolerant_expert_turns_only_when_far_off_and_still_arrives(open_field):
+    """forward_slack 0.1 m: 34° off the path the default expert turns and this one walks on; 74° off
+    both turn; and it still stops within the success radius from every start in the open room."""
+    tolerant = geodesic.expert_for(1.0, forward_slack=0.1)
+    toward = math.atan2(4.55 - 1.0, 4.55 - 1.0)
+    for off, default_action in ((0.6, RIGHT), (-0.6, LEFT)):
+        pose = np.array([1.0, 1.0, toward + off], np.float32)
+        assert int(expert_jit(open_field, pose, geodesic.expert_for(1.0))) == default_action
+        assert int(expert_jit(open_field, pose, tolerant)) == FORWARD
+    assert int(expert_jit(open_field, np.array([1.0, 1.0, toward + 1.3], np.float32), tolerant)) == RIGHT
+    free = jnp.asarray(box_room((6.0, 6.0), num_boxes=8).free)
+    starts = jnp.asarray([[1.0, 1.0, 0.0], [0.8, 4.0, -1.5], [4.0, 0.8, 3.0], [2.5, 2.0, 1.0]], jnp.float32)
+    run = jax.jit(jax.vmap(run_expert_episode, in_axes=(None, None, 0, None)), static_argnums=3)
+    stopped, stop_distance = run(jnp.asarray(open_field), free, starts, tolerant)
+    assert np.all(np.asarray(stopped)) and np.all(np.asarray(stop_distance) < 1.0)
+
+
 def test_expert_config_validation():
     with pytest.raises(ValueError, match="num_headings"):
         ExpertConfig(num_headings=12)

@@ -177,3 +177,11 @@ def test_the_distance_in_a_blocked_pocket_is_the_straight_line_to_the_goal(world
     got = env.distance(with_blocked_field(params, 4, 1), jnp.int32(4), jnp.int32(1), xy)
     expected = jnp.linalg.norm(xy - params.pool.goals[4, 1, :2])
     assert np.isfinite(float(got)) and float(got) == pytest.approx(float(expected), rel=1e-6)
+
+
+def test_the_env_expert_takes_its_forward_slack_from_the_config():
+    env = navenv.NavEnv(navenv.EnvConfig(panorama=PANO, expert_forward_slack=0.1), 64)
+    assert env.expert_config().forward_slack == 0.1 and env.expert_config().stop_radius == 0.8
+    assert navenv.NavEnv(navenv.EnvConfig(panorama=PANO), 64).expert_config().forward_slack == 0.01
+    with pytest.raises(ValueError, match="expert_forward_slack must lie in"):
+        navenv.EnvConfig(expert_forward_slack=0.25)
