@@ -221,7 +221,10 @@ class PPOConfig:
     noise: actuation noise on while acting.  value_warmup_updates: the first updates train the
     critic head alone.  value_clip: the value loss's clip range in the returns' units (0 = none).
     expert_coef: weight of a CE term against the in-env expert's labels, decayed linearly to 0
-    over expert_decay_updates (0 = constant).  goal_yaw_augment: roll every goal panorama's columns
+    over expert_decay_updates (0 = constant).  stop_coef: weight of a binary cross-entropy between
+    the policy's P(STOP) and whether the in-env expert says STOP at the visited state (constant; it
+    anchors STOP to the goal's distance while the other actions are left to the RL terms).
+    goal_yaw_augment: roll every goal panorama's columns
     by a fresh random shift per pool round, as DAgger does (a free 360° rotation).
     vis_lr_scale: as in `BCConfig`.
     """
@@ -246,11 +249,17 @@ class PPOConfig:
     value_clip: float = 1.0
     expert_coef: float = 0.0
     expert_decay_updates: int = 0
+    stop_coef: float = 0.0
     goal_yaw_augment: bool = True
     vis_lr_scale: float = 1.0
 
+    @property
+    def needs_expert_labels(self) -> bool:
+        return self.expert_coef > 0 or self.stop_coef > 0
+
     def __post_init__(self):
-        for name in ("value_warmup_updates", "value_clip", "expert_coef", "expert_decay_updates", "vis_lr_scale"):
+        for name in ("value_warmup_updates", "value_clip", "expert_coef", "expert_decay_updates", "stop_coef",
+                     "vis_lr_scale"):
             if getattr(self, name) < 0:
                 raise ValueError(f"ppo.{name} must be >= 0, got {getattr(self, name)}")
         _positive("ppo", self, "updates", "num_envs", "rollout_len", "epochs", "minibatches", "lr", "max_grad_norm")

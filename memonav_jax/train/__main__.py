@@ -17,6 +17,7 @@ examples:
   python -m memonav_jax.train --config configs/quick.yaml --run-dir runs/quick
   python -m memonav_jax.train --run-dir runs/quick --resume     # continue a run with its own config
   python -m memonav_jax.train --run-dir runs/quick --resume bc.updates=500   # ... and a longer BC stage
+  python -m memonav_jax.train --run-dir runs/bc --resume "run.stages=[pretrain,bc,ppo]"   # a finished run, PPO added
   python -m memonav_jax.train run.time_limit_s=3000             # checkpoint and stop after 50 min
 exit status: 0 done or stopped by run.time_limit_s; 2 bad input; 3 training diverged (NaN/inf);
   4 XLA could not compile or run a program (out of memory, a compiler error); 130/143 SIGINT/SIGTERM.

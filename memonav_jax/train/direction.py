@@ -179,15 +179,25 @@ def within_45deg(pred: jnp.ndarray, offset: jnp.ndarray) -> jnp.ndarray:
     return jnp.mean(error < np.radians(45.0))
 
 
+def with_other_goals(obs: ImageObservation) -> ImageObservation:
+    """obs (B, ...) with each view's goal panorama replaced by the next view's (a roll by one)."""
+    return obs.replace(goal=jax.tree_util.tree_map(lambda x: jnp.roll(x, 1, axis=0), obs.goal))
+
+
 def held_out_scores(actor: Actor, cfg: VisPretrainConfig, state: DirectionState, env_params: EnvParams, key):
     """{"vis_pretrain/val_loss", "vis_pretrain/val_within_45deg" (and "vis_pretrain/val_near_accuracy")}
     of the head on `cfg.batch` random views of `env_params`'s episodes (e.g. the val houses'),
-    drawn as in training (`near_share`), without an update."""
+    drawn as in training (`near_share`), without an update; and "vis_pretrain/val_within_45deg_other_goal",
+    the same views scored with each view given another view's goal panorama: as high as
+    val_within_45deg when the head reads the current view alone (the layout's open directions),
+    not the goal."""
     views = sample_views(actor, env_params, key, cfg.batch, cfg.near_share)
     pred = predict(actor, cfg, state.variables, state.head, views.obs)
+    blind = predict(actor, cfg, state.variables, state.head, with_other_goals(views.obs))
     success = actor.env.config.success_distance
     return {"vis_pretrain/val_loss": pretraining_loss(cfg, pred, views, success),
-            **scores(cfg, pred, views, success, "vis_pretrain/val_")}
+            **scores(cfg, pred, views, success, "vis_pretrain/val_"),
+            "vis_pretrain/val_within_45deg_other_goal": within_45deg(blind[:, :2], views.offset)}
 
 
 def pretrain_direction(actor: Actor, cfg: VisPretrainConfig, env_params: EnvParams, variables: dict, key,

@@ -49,6 +49,7 @@ class Preempted(Exception):
 LENGTH_KEYS = {"pretrain": "pretrain.steps", "bc": "bc.updates", "dagger": "dagger.updates", "ppo": "ppo.updates"}
 POOL_PURPOSE = {"bc": 2, "ppo": 3, "dagger": 5}  # seeds the stages' pool rounds apart
 POLICY_STAGES = ("bc", "dagger", "ppo")
+STAGE_SECTIONS = {"pretrain": ("pretrain",), "bc": ("vis_pretrain", "bc"), "dagger": ("dagger",), "ppo": ("ppo",)}
 
 
 def resume_changes(saved: dict, cfg: Config, stage: str) -> set[str]:
@@ -61,7 +62,12 @@ def resume_changes(saved: dict, cfg: Config, stage: str) -> set[str]:
     except configlib.ConfigError as exc:
         raise CheckpointError(f"the checkpoint's config does not load at this version ({exc}); start a new "
                               "run directory") from None
-    return configlib.changed_keys(saved, configlib.to_dict(cfg)) - resumable_keys(cfg, stage)
+    changed = configlib.changed_keys(saved, configlib.to_dict(cfg)) - resumable_keys(cfg, stage)
+    added = appended_stages(saved["run"]["stages"], cfg.run.stages)
+    if not added:
+        return changed
+    sections = {section for added_stage in added for section in STAGE_SECTIONS[added_stage]}
+    return {key for key in changed if key != "run.stages" and key.split(".")[0] not in sections}
 
 
 def resumable_keys(cfg: Config, stage: str) -> frozenset[str]:
@@ -70,6 +76,16 @@ def resumable_keys(cfg: Config, stage: str) -> frozenset[str]:
     stages = list(cfg.run.stages)
     later = stages[stages.index(stage):] if stage in stages else []
     return BOOKKEEPING_KEYS | {LENGTH_KEYS[s] for s in later}
+
+
+def appended_stages(saved_stages, stages) -> tuple[str, ...]:
+    """The stages `stages` adds after the end of a checkpoint's `saved_stages` when those are its
+    beginning (a finished BC run continued by `dagger` and `ppo`), else ().  A resumed run may add
+    them, with any settings of their own config sections (`STAGE_SECTIONS`): nothing has run them yet."""
+    saved_stages, stages = tuple(saved_stages), tuple(stages)
+    if len(stages) <= len(saved_stages) or stages[:len(saved_stages)] != saved_stages:
+        return ()
+    return stages[len(saved_stages):]
 
 
 class Job:
@@ -139,7 +155,8 @@ class Job:
                 raise CheckpointError(
                     f"the checkpoint was written with another config ({', '.join(sorted(changed))} differ); resume "
                     f"with the run's own config ({self.run_dir / 'config.yaml'}) or start a new run directory "
-                    "(a resumed run may change only the lengths of its current and later stages and "
+                    "(a resumed run may change only the lengths of its current and later stages, add stages after "
+                    "its last one with their own settings, and "
                     f"{', '.join(sorted(BOOKKEEPING_KEYS))})")
             length = stage_lengths(self.cfg)[meta["stage"]]
             if length < meta["stage_update"]:

@@ -115,6 +115,17 @@ def behaviour_cloning_loss(logits, expert_action, weight):
     return (ce * weight).sum() / jnp.maximum(weight.sum(), 1.0)
 
 
+def stop_binary_cross_entropy(logits, stop_label, weight):
+    """Binary cross-entropy of the policy's P(STOP) (from logits (T, B, A)) against stop_label (T, B)
+    bool, weighted (T, B): a term on the STOP decision alone, which leaves the split of the other
+    actions' probability free."""
+    logp = jax.nn.log_softmax(logits.astype(jnp.float32))
+    log_stop = logp[..., STOP]
+    log_other = jax.nn.logsumexp(jnp.delete(logp, STOP, axis=-1, assume_unique_indices=True), axis=-1)
+    bce = -jnp.where(stop_label, log_stop, log_other)
+    return (bce * weight).sum() / jnp.maximum(weight.sum(), 1.0)
+
+
 def stop_adjusted(logits, stop_weight: float):
     """logits (..., A) with log(stop_weight) added at STOP.  A CE that weighs STOP labels by w has
     its optimum at softmax(z) ∝ w·p(STOP), p(others); taken on these logits, its optimum is

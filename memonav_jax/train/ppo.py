@@ -4,7 +4,8 @@ Options that let PPO take over from imitation: the first `value_warmup_updates` 
 the critic head (policy, entropy and auxiliary terms off, every other gradient zeroed); the value
 loss is clipped at `value_clip` in the returns' units; with `expert_coef` > 0 the rollout also
 records the in-env expert's label at every visited state and the loss adds their cross-entropy,
-weighted by expert_coef decayed linearly to 0 over `expert_decay_updates`.
+weighted by expert_coef decayed linearly to 0 over `expert_decay_updates`; with `stop_coef` > 0 it
+adds the binary cross-entropy of the policy's P(STOP) against the expert's STOP, at a constant weight.
 """
 
 from __future__ import annotations
@@ -45,15 +46,23 @@ def ppo_loss(params, state: TrainState, actor: Actor, cfg: PPOConfig, env_params
     policy_terms = (parts["policy"] - cfg.entropy_coef * parts["entropy"]
                     + cfg.aux_coef * (parts["have_been"] + parts["distance"]))
     if expert_action is not None:
-        parts["expert_ce"] = losses.behaviour_cloning_loss(out.logits, expert_action, weight)
-        policy_terms = policy_terms + expert_weight * parts["expert_ce"]
+        policy_terms = policy_terms + expert_terms(parts, cfg, out.logits, expert_action, weight, expert_weight)
     total = cfg.value_coef * parts["value"] + jnp.where(warmup, 0.0, policy_terms)
     return total, parts
 
 
+def expert_terms(parts: dict, cfg: PPOConfig, logits, expert_action, weight, expert_weight):
+    """The loss terms against the expert's labels expert_action (T, b) at the visited states, logits
+    (T, b, A), weight (T, b): expert_weight × the CE, plus cfg.stop_coef × the binary cross-entropy
+    of P(STOP) against the expert's STOP; both are logged into `parts` -> ()."""
+    parts["expert_ce"] = losses.behaviour_cloning_loss(logits, expert_action, weight)
+    parts["stop_bce"] = losses.stop_binary_cross_entropy(logits, expert_action == STOP, weight)
+    return expert_weight * parts["expert_ce"] + cfg.stop_coef * parts["stop_bce"]
+
+
 def rollout(actor: Actor, cfg: PPOConfig, env_params: EnvParams, state: TrainState, carry: RolloutCarry, key):
     """The update's segment: (carry, records, expert labels or None, stats, last_value)."""
-    if cfg.expert_coef > 0:
+    if cfg.needs_expert_labels:
         carry, segment, stats, last_value = imitation.learner_segment(
             actor, state.variables, state.loc_variables, env_params, carry, key, cfg.rollout_len, 0.0, "end")
         return carry, segment.records, segment.expert_action, stats, last_value

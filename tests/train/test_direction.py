@@ -192,3 +192,9 @@ def test_held_out_scores_are_the_heads_scores_on_the_views_of_the_given_episodes
     error = np.degrees(np.abs(np.angle(np.exp(1j * (np.arctan2(pred[:, 1], pred[:, 0]) - offset)))))
     np.testing.assert_allclose(scores["vis_pretrain/val_within_45deg"], np.mean(error < 45.0))
     np.testing.assert_allclose(scores["vis_pretrain/val_loss"], float(losses.bearing_loss(pred, offset)), rtol=1e-6)
+    other = direction.with_other_goals(obs)
+    np.testing.assert_array_equal(other.goal.rgb[1:], obs.goal.rgb[:-1])
+    np.testing.assert_array_equal(other.current.rgb, obs.current.rgb)
+    blind = jax.jit(lambda s, o: direction.predict(actor, cfg.vis_pretrain, s.variables, s.head, o))(state, other)
+    np.testing.assert_allclose(scores["vis_pretrain/val_within_45deg_other_goal"],
+                               float(direction.within_45deg(blind, offset)))

@@ -28,7 +28,7 @@ from memonav_jax.agent import policy
 from memonav_jax.env import episodes, geodesic
 from memonav_jax.env.geodesic import STOP
 from memonav_jax.env.scenes.scene import scene_at
-from memonav_jax.train import bc, dagger, losses
+from memonav_jax.train import bc, dagger, losses, ppo
 from memonav_jax.train import job as job_lib
 from memonav_jax.train.state import new_train_state
 from tests.helpers import assert_trees_equal, tiny_config
@@ -285,6 +285,27 @@ def test_value_clip_zero_is_the_plain_squared_error_and_expert_weight_decays():
     assert float(plain) == pytest.approx(0.5 * 4.0) and float(clipped) == pytest.approx(0.5 * 16.0)
     np.testing.assert_allclose([losses.decayed(0.5, 4, u) for u in (0, 2, 4, 8)], [0.5, 0.25, 0.0, 0.0])
     assert float(losses.decayed(0.5, 0, 100)) == 0.5
+
+
+@pytest.mark.parametrize("stop_coef", [0.0, 2.0])
+def test_ppo_adds_the_stop_term_with_its_coef_and_logs_both_expert_terms(stop_coef):
+    cfg = load_config(None, ["ppo.expert_coef=0.5", f"ppo.stop_coef={stop_coef}"]).ppo
+    assert cfg.needs_expert_labels
+    logits = jnp.array([[[2.0, 0.0, 1.0, 0.0], [0.0, 3.0, 0.0, 0.0]]])  # (T, B, A)
+    labels, weight = jnp.array([[STOP, 1]]), jnp.ones((1, 2))
+    parts = {}
+    term = ppo.expert_terms(parts, cfg, logits, labels, weight, 0.25)
+    expected = 0.25 * losses.behaviour_cloning_loss(logits, labels, weight) + stop_coef * losses.stop_binary_cross_entropy(
+        logits, labels == STOP, weight)
+    np.testing.assert_allclose(float(term), float(expected), rtol=1e-6)
+    assert set(parts) == {"expert_ce", "stop_bce"} and float(parts["stop_bce"]) > 0
+
+
+def test_ppo_records_expert_labels_for_the_stop_term_alone_and_refuses_a_negative_one():
+    assert load_config(None, ["ppo.stop_coef=1.0"]).ppo.needs_expert_labels
+    assert not load_config(None, []).ppo.needs_expert_labels
+    with pytest.raises(ConfigError, match=r"ppo\.stop_coef must be >= 0"):
+        load_config(None, ["ppo.stop_coef=-1"])
 
 
 REHEARSING = ("run.stages=[dagger]", "dagger.updates=3", "eval.every=0", "dagger.rehearsal_envs=2")

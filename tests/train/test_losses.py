@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from memonav_jax.env.navenv import STOP
 from memonav_jax.train import losses
 
 
@@ -111,3 +112,18 @@ def test_bearing_loss_is_zero_on_the_path_direction_and_four_opposite_it():
     # the squared chord: a prediction 90° off costs 2 on that step
     quarter = jnp.stack([jnp.cos(offset + jnp.pi / 2), jnp.sin(offset + jnp.pi / 2)], axis=-1)
     assert float(losses.bearing_loss(quarter, offset)) == pytest.approx(2.0, rel=1e-6)
+
+
+def test_the_stop_cross_entropy_scores_p_stop_alone():
+    stop = jnp.array([[True, False]])  # (T, B)
+    weight = jnp.ones((1, 2))
+    logits = jnp.array([[[0.5, 1.0, 2.0, 3.0], [0.5, 1.0, 2.0, 3.0]]])
+    p_stop = float(jax.nn.softmax(logits[0, 0])[STOP])
+    by_hand = np.mean([-np.log(p_stop), -np.log(1.0 - p_stop)])
+    np.testing.assert_allclose(float(losses.stop_binary_cross_entropy(logits, stop, weight)), by_hand, rtol=1e-5)
+    others_reordered = logits.at[..., 1:].set(logits[..., :0:-1])  # the same P(STOP), another split of the rest
+    np.testing.assert_allclose(float(losses.stop_binary_cross_entropy(others_reordered, stop, weight)), by_hand,
+                               rtol=1e-5)
+    only_first = jnp.array([[1.0, 0.0]])
+    np.testing.assert_allclose(float(losses.stop_binary_cross_entropy(logits, stop, only_first)), -np.log(p_stop),
+                               rtol=1e-5)
