@@ -343,6 +343,10 @@ class Config:
         if self.agent.direction_width != self.vis_pretrain.head_width:
             raise ValueError(f"agent.direction_width ({self.agent.direction_width}) is the width of the head that "
                              f"vis_pretrain fits: set it equal to vis_pretrain.head_width ({self.vis_pretrain.head_width})")
+        if self.agent.direction_near and not self.vis_pretrain.near_coef > 0:
+            raise ValueError("agent.direction_near=true reads the head's near logit, which vis_pretrain fits only "
+                             "with vis_pretrain.near_coef > 0 (and vis_pretrain.near_share > 0 to draw near views): "
+                             "set them, or drop agent.direction_near")
 
 
 # keys a run may change when resumed, and that are not part of what it trains (its recipe)

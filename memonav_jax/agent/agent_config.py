@@ -65,6 +65,9 @@ class AgentConfig:
                       (frozen; `vis_pretrain`) and reads its (cos, sin) of the path's direction as
                       two more policy-fusion inputs (map-based variants only).
     direction_width:  that head's hidden width (equal to vis_pretrain.head_width).
+    direction_near:   with direction_input, the policy also reads the head's third output, the
+                      logit of "the goal is within the success radius" that the pretraining fits
+                      when vis_pretrain.near_coef > 0: one more policy-fusion input, for STOP.
     bearing_head:     beyond the paper, training only: an auxiliary head on the LSTM output that
                       predicts (cos, sin) of the shortest path's direction relative to the agent's
                       heading (`geodesic.best_heading_offset`); trained where a stage's
@@ -103,6 +106,7 @@ class AgentConfig:
     goal_in_fusion: bool = False
     direction_input: bool = False
     direction_width: int = 64
+    direction_near: bool = False
     bearing_head: bool = False
 
     def __post_init__(self):
@@ -204,6 +208,9 @@ def _check_consistency(cfg: AgentConfig) -> None:
     if cfg.variant == "cnnlstm" and cfg.direction_input:
         raise ValueError("agent.direction_input=true is for the map-based variants (it adds policy-fusion inputs): "
                          "use agent.variant='memonav' or 'vgm', or drop agent.direction_input.")
+    if cfg.direction_near and not cfg.direction_input:
+        raise ValueError("agent.direction_near=true reads the near logit of the direction head that "
+                         "agent.direction_input keeps: set agent.direction_input=true too, or drop agent.direction_near.")
 
 
 _VARIANT_PRESETS: dict[str, dict[str, Any]] = {

@@ -52,6 +52,8 @@ Departures from the paper / reference code, with reasons:
   and its (cos, sin) of the path's direction are two more input columns of the policy-fusion MLP
   (at unit scale, as goal_match's s_cur).  The head was fitted at random reachable poses, the
   states the learner reaches on its own, where the policy's state alone does not hold the direction.
+  With direction_near the head's third output, the logit that the goal is within the success
+  radius (pretrained with vis_pretrain.near_coef > 0), is a third column, for STOP.
 - The action is not sampled here: the caller samples from `logits` and stores the executed action
   with `state.replace(prev_action=action)` (teacher forcing feeds the expert's action instead).
 """
@@ -259,7 +261,7 @@ class MemoNavNet(nn.Module):
         if cfg.bearing_head:
             self.bearing_mlp = MLP((dim, 2), dtype=dtype)
         if cfg.direction_input:
-            self.direction_head = DirectionHead(cfg.direction_width)
+            self.direction_head = DirectionHead(cfg.direction_width, 3 if cfg.direction_near else 2)
 
     def _make_graph(self, dtype):
         cfg = self.cfg
@@ -349,8 +351,9 @@ class MemoNavNet(nn.Module):
                            ltm_out=ltm_out.astype(jnp.float32))
 
     def direction_estimate(self, e_cur, e_goal):
-        """(B, 2) the frozen direction head's (cos, sin) of [e_cur, e_goal] (B, D) each, with no
-        gradient to the head or F_vis; None without agent.direction_input."""
+        """(B, 2) the frozen direction head's (cos, sin) of [e_cur, e_goal] (B, D) each (B, 3 with the
+        near logit under agent.direction_near), with no gradient to the head or F_vis; None without
+        agent.direction_input."""
         if not self.cfg.direction_input:
             return None
         both = jnp.concatenate([e_cur, e_goal], axis=-1).astype(jnp.float32)

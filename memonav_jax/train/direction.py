@@ -164,12 +164,14 @@ def direction_update(actor: Actor, cfg: VisPretrainConfig, env_params: EnvParams
     return DirectionState(variables, head, opt_state, state.step + 1, key), metrics
 
 
-def with_policy_head(variables: dict, head: dict) -> dict:
+def with_policy_head(variables: dict, head: dict, keep_near: bool = False) -> dict:
     """The policy variables with the pretrained head as params["direction_head"] (what
-    `agent.direction_input` reads), its output layer cut to (cos, sin) when it has the near logit."""
+    `agent.direction_input` reads), its output layer cut to (cos, sin) when it has the near logit
+    and `keep_near` (`agent.direction_near`) is off."""
     params = jax.tree_util.tree_map(lambda x: x, head["params"])
     last = f"Dense_{len(params) - 1}"
-    params[last] = {"kernel": params[last]["kernel"][:, :2], "bias": params[last]["bias"][:2]}
+    if not keep_near:
+        params[last] = {"kernel": params[last]["kernel"][:, :2], "bias": params[last]["bias"][:2]}
     return {**variables, "params": {**variables["params"], "direction_head": params}}
 
 

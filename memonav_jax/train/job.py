@@ -488,7 +488,7 @@ def run_vis_pretrain(job: Job, variables, env_params):
     finally:
         bar.close()
     if job.cfg.agent.direction_input:
-        variables = direction.with_policy_head(variables, head)
+        variables = direction.with_policy_head(variables, head, keep_near=job.cfg.agent.direction_near)
     return variables, {**last, "vis_pretrain/wall_s": time.perf_counter() - t0}
 
 

@@ -692,6 +692,23 @@ def test_direction_input_adds_the_head_and_two_fusion_rows_and_is_refused_for_cn
         small("cnnlstm", direction_input=True)
 
 
+def test_direction_near_adds_the_near_logit_as_a_third_fusion_row_read_from_the_frozen_head():
+    d = SMALL["embed_dim"]
+    cfg = small("memonav", direction_input=True, direction_near=True, direction_width=8)
+    shapes = jax.tree_util.tree_map(lambda x: x.shape, jax.eval_shape(
+        lambda k: policy.init_params(cfg, k, OBS), jax.random.PRNGKey(0)))
+    assert shapes["params"]["direction_head"]["Dense_2"]["kernel"] == (8, 3)
+    assert shapes["params"]["fusion"]["dense0"]["kernel"] == (3 * d + 3, 2 * d)
+    variables = variables_of(cfg)
+    e_cur, e_goal = (jnp.asarray(random_units(k, (B, d))) for k in (7, 8))
+    estimate = policy.MemoNavNet(cfg).apply(variables, e_cur, e_goal, method=policy.MemoNavNet.direction_estimate)
+    direct = DirectionHead(8, 3).apply({"params": variables["params"]["direction_head"]},
+                                       jnp.concatenate([e_cur, e_goal], -1))
+    np.testing.assert_allclose(estimate, direct, rtol=1e-6)
+    with pytest.raises(ValueError, match="direction_input=true too"):
+        small("memonav", direction_near=True)
+
+
 def test_direction_input_feeds_the_frozen_heads_cos_sin_through_its_fusion_rows():
     """The head's output is the two added fusion columns: with their rows zeroed the logits are the
     paper model's on the same weights; with them, the logits move with the head's output; and no

@@ -144,6 +144,27 @@ def test_the_policy_head_is_the_pretrained_heads_cos_sin():
                                direction.DirectionHead(width, 3).apply(head, x)[:, :2], rtol=1e-6)
 
 
+def test_with_direction_near_the_policy_keeps_the_heads_near_logit_too():
+    width, d = 8, 6
+    head = direction.DirectionHead(width, 3).init(jax.random.PRNGKey(0), jnp.zeros((1, 2 * d)))
+    kept = direction.with_policy_head({"params": {}}, head, keep_near=True)["params"]["direction_head"]
+    chex.assert_trees_all_equal(kept, head["params"])
+    x = jax.random.normal(jax.random.PRNGKey(1), (5, 2 * d))
+    out = direction.DirectionHead(width, 3).apply({"params": kept}, x)
+    np.testing.assert_allclose(out, direction.DirectionHead(width, 3).apply(head, x), rtol=1e-6)
+
+
+def test_direction_near_needs_direction_input_and_the_near_target():
+    near = ("vis_pretrain.near_coef=1.0", "vis_pretrain.near_share=0.5")
+    with pytest.raises(ValueError, match="agent.direction_input=true too"):
+        tiny_config("agent.direction_near=true", *JOB[4:], *near)
+    with pytest.raises(ValueError, match="vis_pretrain.near_coef > 0"):
+        tiny_config("agent.direction_input=true", "agent.direction_near=true", *JOB[4:], "agent.direction_width=8")
+    cfg = tiny_config("agent.direction_input=true", "agent.direction_near=true", *JOB[4:], *near,
+                      "agent.direction_width=8")
+    assert cfg.agent.direction_near and cfg.vis_pretrain.near_coef == 1.0
+
+
 def test_direction_input_needs_the_pretraining_that_fits_its_head():
     with pytest.raises(ValueError, match="vis_pretrain.steps > 0"):
         tiny_config("agent.direction_input=true", "vis_pretrain.steps=0")
