@@ -89,6 +89,15 @@ def test_the_shipped_variant_files_name_only_the_variant_and_equal_the_preset():
     assert memonav.agent == variant_config("memonav")
 
 
+def test_the_goal_match_recipe_is_the_ppo_recipe_with_goal_match_only():
+    ppo = load_config(str(CONFIGS / "memonav_ppo.yaml"))
+    assert not ppo.agent.goal_match and ppo.ppo.stop_coef > 0 and ppo.run.stages[-1] == "ppo"
+    assert load_config(str(CONFIGS / "memonav_goal_match.yaml")) == load_config(
+        str(CONFIGS / "memonav_ppo.yaml"), ["agent.goal_match=true"])
+    paper = load_config(str(CONFIGS / "memonav.yaml")).agent
+    assert preset_of(ppo.agent) == preset_of(paper) and ppo.agent.embed_dim == paper.embed_dim
+
+
 def test_a_variant_override_of_a_built_config_applies_the_preset_only_when_the_variant_changes():
     ablated = configlib.apply_overrides(Config(), ["agent.ltm=recurrent"])
     assert configlib.apply_overrides(ablated, ["agent.variant=memonav"]).agent.ltm == "recurrent"
