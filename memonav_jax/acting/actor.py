@@ -4,9 +4,10 @@ A segment stores, per step, only what replays it (DESIGN.md "PPO storage"): the 
 indices (the panorama is re-rendered from them), the frozen F_loc embedding (the memory is rebuilt
 from it), the flags and the PPO quantities — never a 100×512 memory per step.  The agent state at
 the segment start is kept once.  With agent.goal_match the goal's F_loc embedding (obs.goal_loc)
-is not stored either: F_loc embeds the goal panorama beside the current one, at each decision of
-a rollout and over the re-rendered observations of a replay (F_loc is frozen, so both give the
-same per-step value).
+is not stored either: it comes from a table of every pool goal's F_loc embedding
+(`Actor.pool_goal_locs`, where embedding the P·K pool goals once is cheaper than each step's goal),
+or else F_loc embeds the goal panorama beside the current one, at each decision of a rollout and
+over the re-rendered observations of a replay (F_loc is frozen, so all give the same per-step value).
 
 The env's observation dict becomes the agent's typed observation here (`Actor.observation`).
 """
@@ -135,34 +136,50 @@ class Actor:
             have_been=info["have_been"], target_score=info["target_distance_score"],
         )
 
-    def goal_table(self, variables, env_params: EnvParams, steps: int, batch: int):
+    def goal_table(self, variables, env_params: EnvParams, steps: int, batch: int,
+                   loc_variables=None) -> goal_cache.GoalTable | None:
         """Every pool goal's F_vis embedding (P, K, D) for `steps` × `batch` decisions with fixed
-        variables, or None when encoding each decision's goal is cheaper (P·K > steps·batch)."""
-        num_episodes, max_goals = env_params.goal_rgb.shape[:2]
-        if num_episodes * max_goals > steps * batch:
+        variables, and with agent.goal_match and `loc_variables` its F_loc embedding, as a
+        `goal_cache.GoalTable`; None when encoding each decision's goal is cheaper (P·K > steps·batch)."""
+        if not goal_cache.table_pays(env_params.goal_rgb, steps, batch):
             return None
         encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
-        return goal_cache.pool_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth)
+        embedding = goal_cache.pool_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth)
+        return goal_cache.GoalTable(embedding=embedding,
+                                    loc=self.pool_goal_locs(loc_variables, env_params, steps, batch))
+
+    def pool_goal_locs(self, loc_variables, env_params: EnvParams, steps: int, batch: int):
+        """(P, K, D) F_loc embeddings of every pool goal where agent.goal_match reads them and
+        `goal_cache.table_pays`; else None.  F_loc is frozen, so the table serves rollouts and
+        replays alike."""
+        if not self.cfg.goal_match or loc_variables is None or not goal_cache.table_pays(
+                env_params.goal_rgb, steps, batch):
+            return None
+        localise = lambda rgb, depth: self.localise(loc_variables, Panorama(rgb=rgb, depth=depth))
+        return goal_cache.pool_goal_embeddings(localise, env_params.goal_rgb, env_params.goal_depth)
 
     def act(self, variables, loc_variables, carry: RolloutCarry, key, greedy: bool = False, forgetting=None,
             goal_table=None, sample_keys=None, forget_fraction=None):
         """One agent decision for the batch: returns (action, log_prob, value, loc, output, agent_state).
 
-        goal_table: optional (P, K, D) pool goal embeddings (`goal_table`) used instead of F_vis on
-        the goal panoramas.  sample_keys: optional (B,) keys, one per env, to sample each env's
+        goal_table: optional `goal_cache.GoalTable` (`goal_table`) whose pool goal embeddings are
+        used instead of F_vis (and, with agent.goal_match, F_loc) on the goal panoramas.  sample_keys: optional (B,) keys, one per env, to sample each env's
         action with its own key (so an env's actions do not depend on its batch position).
         forget_fraction: optional (B,) per-env forgetting fraction p (`policy.agent_step`).
-        With agent.goal_match F_loc embeds the goal panoramas beside the current ones."""
+        With agent.goal_match and no F_loc table, F_loc embeds the goal panoramas beside the current ones."""
         state = carry.env_state
         k_net, k_sample = jax.random.split(key)
         obs = self.observation(state)
-        if self.cfg.goal_match:
+        goal_at = (state.episode.episode, state.episode.goal_index)
+        loc_table = None if goal_table is None else goal_table.loc
+        if self.cfg.goal_match and loc_table is None:
             loc, goal_loc = self.localise_with_goal(loc_variables, obs)
             obs = obs.replace(goal_loc=goal_loc)
         else:
             loc = self.localise(loc_variables, obs.current)
+            obs = obs if loc_table is None else obs.replace(goal_loc=loc_table[goal_at])
         if goal_table is not None:
-            obs = obs.with_goal_embedding(goal_table[state.episode.episode, state.episode.goal_index])
+            obs = obs.with_goal_embedding(goal_table.embedding[goal_at])
         out, agent_state = self.agent.step({"policy": variables, "loc": loc_variables}, carry.agent_state, obs,
                                            state.info["episode_start"], state.info["goal_changed"], k_net,
                                            train=False, forgetting=forgetting, loc=loc,
@@ -185,7 +202,7 @@ class Actor:
     def policy_segment(self, variables, loc_variables, env_params, carry: RolloutCarry, key, length: int):
         """`length` policy steps. Returns (carry, records (T, B), stats, last_value (B,))."""
         batch = carry.env_state.done.shape[0]
-        table = self.goal_table(variables, env_params, length + 1, batch)
+        table = self.goal_table(variables, env_params, length + 1, batch, loc_variables)
 
         def body(c, k):
             action, log_prob, value, loc, _, agent_state = self.act(variables, loc_variables, c, k, goal_table=table)
@@ -267,7 +284,11 @@ class Actor:
         encode = functools.partial(policy.encode_panoramas, variables, self.cfg)
         if not train_vis:
             encode = lambda rgb, depth, encode=encode: jax.lax.stop_gradient(encode(rgb, depth))
-        frames, goal_loc = self.over_segment(env_params, records, self.replay_frame(encode, loc_variables), remat=remat)
+        goal_locs = self.pool_goal_locs(loc_variables, env_params, *records.action.shape)
+        frame = self.replay_frame(encode, loc_variables, embed_goals=goal_locs is None)
+        frames, goal_loc = self.over_segment(env_params, records, frame, remat=remat)
+        if goal_locs is not None:
+            goal_loc = goal_locs[records.episode, records.goal_index]
         obs = EmbeddedObservation(embedding=frames, goal_embedding=self.segment_goals(encode, env_params, records),
                                   goal_loc=goal_loc)
         if replay_lib.replay_mode(self.cfg, train) == "parallel":
@@ -279,10 +300,11 @@ class Actor:
         return goal_cache.segment_goal_embeddings(encode, env_params.goal_rgb, env_params.goal_depth, records.episode,
                                                   records.goal_index, GOAL_SLOTS_PER_ENV * records.action.shape[1])
 
-    def replay_frame(self, encode, loc_variables):
-        """obs -> (F_vis of the current panoramas (B, D), with agent.goal_match F_loc of the goal
-        panoramas (B, D) without gradient, else None): what a replay needs of each rendered step."""
-        if not self.cfg.goal_match:
+    def replay_frame(self, encode, loc_variables, embed_goals: bool = True):
+        """obs -> (F_vis of the current panoramas (B, D), with agent.goal_match and embed_goals F_loc
+        of the goal panoramas (B, D) without gradient, else None): what a replay needs of each
+        rendered step (embed_goals=False where the goals' F_loc comes from a pool table)."""
+        if not self.cfg.goal_match or not embed_goals:
             return lambda obs: (encode(obs.current.rgb, obs.current.depth), None)
         if loc_variables is None:
             raise ValueError("agent.goal_match=true: Actor.replay needs loc_variables (F_loc's variables) to embed "

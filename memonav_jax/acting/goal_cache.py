@@ -20,8 +20,25 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 Encode = Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray]
+
+
+@struct.dataclass
+class GoalTable:
+    """Every pool goal's embeddings for one rollout of fixed parameters: `embedding` (P, K, D),
+    F_vis's e_goal; `loc` (P, K, D), F_loc's embedding where agent.goal_match reads it, else None."""
+
+    embedding: jnp.ndarray
+    loc: jnp.ndarray | None = None
+
+
+def table_pays(goal_rgb: jnp.ndarray, steps: int, batch: int) -> bool:
+    """Whether embedding every pool goal (P·K panoramas, goal_rgb (P, K, ...)) once costs no more
+    than embedding each of `steps` × `batch` decisions' goals."""
+    num_episodes, max_goals = goal_rgb.shape[:2]
+    return num_episodes * max_goals <= steps * batch
 
 
 def pool_goal_embeddings(encode: Encode, goal_rgb: jnp.ndarray, goal_depth: jnp.ndarray,

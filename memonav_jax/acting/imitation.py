@@ -98,7 +98,7 @@ def learner_segment(actor: Actor, variables, loc_variables, env_params: EnvParam
     """
     if wrong_stop not in ("expert", "end"):
         raise ValueError(f"wrong_stop must be 'expert' or 'end', got {wrong_stop!r}")
-    table = actor.goal_table(variables, env_params, length + 1, carry.env_state.done.shape[0])
+    table = actor.goal_table(variables, env_params, length + 1, carry.env_state.done.shape[0], loc_variables)
     expert = jax.vmap(actor.env.expert_action, in_axes=(None, 0))
 
     def body(c, k):

@@ -88,7 +88,7 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
         done=jnp.zeros(num, bool), stops=metrics.empty_stop_tally(num), ended_by_stop=jnp.zeros(num, bool),
         stop_distance=jnp.zeros(num, jnp.float32), actions=behaviour.empty_action_tally(num),
     )
-    table = None if expert else actor.goal_table(variables, env_params, env.config.max_steps, num)
+    table = None if expert else actor.goal_table(variables, env_params, env.config.max_steps, num, loc_variables)
 
     def body(state, t):
         c, rec = state

@@ -186,7 +186,7 @@ def _record_device(actor: Actor, variables, loc_variables, env_params: EnvParams
     end = EpisodeEnd(done=jnp.zeros(num, bool), final_pose=env_state.episode.pose,
                      measures={k: jnp.zeros(num, env_state.info[k].dtype) for k in END_MEASURES})
     step_env = jax.vmap(env.step, in_axes=(None, 0, 0, None))
-    table = actor.goal_table(variables, env_params, env.config.max_steps, num)
+    table = actor.goal_table(variables, env_params, env.config.max_steps, num, loc_variables)
 
     def body(loop, t):
         c, positions, end = loop

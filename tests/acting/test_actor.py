@@ -105,8 +105,8 @@ def test_replay_reproduces_the_rollout(setup):
 
 @pytest.mark.slow  # a second network and rollout to compile: minutes on CPU
 def test_goal_match_replay_reproduces_the_rollout(setup):
-    """With agent.goal_match F_loc embeds the goal beside the current panorama, at each decision of
-    the rollout and over the replay's re-rendered steps: both give the per-step F_loc of the goal."""
+    """With agent.goal_match the goal's F_loc comes from a table of every pool goal or from F_loc
+    beside the current panorama: both give the same decision, and the replay reproduces the rollout."""
     cfg, actor, params, variables, loc_variables = setup
     agent_cfg = dataclasses.replace(cfg.agent, goal_match=True)
     actor = Actor(actor.env, agent_cfg)
@@ -120,12 +120,28 @@ def test_goal_match_replay_reproduces_the_rollout(setup):
     (loc, goal_loc), loc_alone, goal_loc_alone = localised(loc_variables, obs)
     np.testing.assert_allclose(loc, loc_alone, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(goal_loc, goal_loc_alone, rtol=1e-5, atol=1e-5)
+    table = jax.jit(actor.goal_table, static_argnums=(2, 3))(variables, params, length + 1, num_envs, loc_variables)
+    p, k = params.goal_rgb.shape[:2]
+    goal_panoramas = Panorama(rgb=params.goal_rgb.reshape(p * k, *params.goal_rgb.shape[2:]),
+                              depth=params.goal_depth.reshape(p * k, *params.goal_depth.shape[2:]))
+    np.testing.assert_allclose(table.loc.reshape(p * k, -1), jax.jit(actor.localise)(loc_variables, goal_panoramas),
+                               rtol=1e-5, atol=1e-5)
+    act = jax.jit(lambda t: actor.act(variables, loc_variables, carry, jax.random.PRNGKey(7), goal_table=t)[4])
+    with_table, without_table = act(table), act(None)  # F_loc of each goal from the table, or per step
+    assert with_table.logits.shape == (num_envs, 4)
+    np.testing.assert_allclose(with_table.logits, without_table.logits, rtol=1e-4, atol=1e-4)
     segment = jax.jit(actor.policy_segment, static_argnums=(5,))
     _, records, _, _ = segment(variables, loc_variables, params, carry, jax.random.PRNGKey(5), length)
+    assert actor.pool_goal_locs(loc_variables, params, length, num_envs) is not None  # both used the table
     log_prob, value = replayed_log_prob_and_value(actor, variables, params, carry.agent_state, records,
                                                   jax.random.PRNGKey(6), loc_variables)
     np.testing.assert_allclose(log_prob, records.log_prob, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(value, records.value, rtol=1e-4, atol=1e-4)
+    per_step = Actor(actor.env, agent_cfg)
+    per_step.pool_goal_locs = lambda *args: None  # the replay's other path: F_loc on each re-rendered goal
+    log_prob_per_step, _ = replayed_log_prob_and_value(per_step, variables, params, carry.agent_state, records,
+                                                       jax.random.PRNGKey(6), loc_variables)
+    np.testing.assert_allclose(log_prob_per_step, records.log_prob, rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match="loc_variables"):
         actor.replay(variables, params, carry.agent_state, records, jax.random.PRNGKey(6), train=False)
 
