@@ -129,7 +129,7 @@ def segment_distance(actor: Actor, env_params: EnvParams, records: StepRecord) -
 def segment_bearing(actor: Actor, env_params: EnvParams, records: StepRecord) -> jnp.ndarray:
     """(T, B) radians: the shortest path's direction from each recorded pose to its current goal,
     relative to the recorded yaw (`geodesic.best_heading_offset`, the expert's own settings)."""
-    cfg = geodesic.expert_for(actor.env.config.success_distance)
+    cfg = actor.env.expert_config()
     fields = env_params.pool.fields
     one = lambda e, g, pose: geodesic.best_heading_offset(fields[e, g], pose, cfg)
     return jax.vmap(jax.vmap(one))(records.episode, records.goal_index, records.pose)

@@ -247,12 +247,12 @@ class ExpertConfig:
                 raise ValueError(f"expert.{name} must be non-negative, got {getattr(self, name)}")
 
 
-def expert_for(success_distance: float, **overrides) -> ExpertConfig:
+def expert_for(success_distance: float, margin: float = STOP_MARGIN, **overrides) -> ExpertConfig:
     """The expert of an env whose STOP succeeds within `success_distance` metres: it stops once
-    the geodesic distance is below success_distance − STOP_MARGIN (0.8 m for the default 1 m)."""
-    if success_distance <= STOP_MARGIN:
-        raise ValueError(f"success_distance must exceed the expert's STOP margin {STOP_MARGIN} m, got {success_distance}")
-    return ExpertConfig(**{"stop_radius": success_distance - STOP_MARGIN, **overrides})
+    the geodesic distance is below success_distance − margin (0.8 m for the default 1 m and 0.2 m)."""
+    if success_distance <= margin:
+        raise ValueError(f"success_distance must exceed the expert's STOP margin {margin} m, got {success_distance}")
+    return ExpertConfig(**{"stop_radius": success_distance - margin, **overrides})
 
 
 def _cell_finite(field: jnp.ndarray, cells: jnp.ndarray) -> jnp.ndarray:

@@ -45,6 +45,9 @@ class EnvConfig:
     costs at most this many metres more than the best heading's (`geodesic.ExpertConfig`); the
     default saves only turns that gain almost nothing, larger values (below the forward step) give
     an expert that turns only once its heading is far off the path, e.g. 0.1 m: about 50°.
+    expert_stop_margin: the expert calls STOP once the geodesic distance is below
+    success_distance − this margin (`geodesic.expert_for`; 0.8 m by default); a larger margin
+    labels STOP only deeper inside the success radius.
     """
 
     panorama: render.PanoramaConfig = render.PanoramaConfig()
@@ -59,6 +62,7 @@ class EnvConfig:
     have_been_radius: float = 1.0
     have_been_recent: int = 10
     expert_forward_slack: float = 0.01
+    expert_stop_margin: float = geodesic.STOP_MARGIN
 
     def __post_init__(self):
         for name in ("max_steps", "stuck_steps"):
@@ -69,6 +73,9 @@ class EnvConfig:
         if not 0.0 <= self.expert_forward_slack < self.motion.forward_m:
             raise ValueError(f"env.expert_forward_slack must lie in [0, env.motion.forward_m = {self.motion.forward_m}) "
                              f"(a forward move must still bring the expert nearer), got {self.expert_forward_slack}")
+        if not 0.0 <= self.expert_stop_margin < self.success_distance:
+            raise ValueError(f"env.expert_stop_margin must lie in [0, env.success_distance = {self.success_distance}) "
+                             f"(the expert must still stop inside the success radius), got {self.expert_stop_margin}")
 
 
 @struct.dataclass
@@ -316,8 +323,10 @@ class NavEnv:
         return geodesic.expert_action(field, ep.pose, self.expert_config() if expert_cfg is None else expert_cfg)
 
     def expert_config(self) -> geodesic.ExpertConfig:
-        """The in-env expert's settings: STOP by the success radius, forward by expert_forward_slack."""
-        return geodesic.expert_for(self.config.success_distance, forward_slack=self.config.expert_forward_slack)
+        """The in-env expert's settings: STOP by the success radius less expert_stop_margin, forward
+        by expert_forward_slack."""
+        return geodesic.expert_for(self.config.success_distance, margin=self.config.expert_stop_margin,
+                                   forward_slack=self.config.expert_forward_slack)
 
 
 def build_params(env: NavEnv, bank: Scene, pool: EpisodePool, chunk: int = 256) -> EnvParams:

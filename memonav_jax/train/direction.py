@@ -92,7 +92,7 @@ def sample_views(actor: Actor, env_params: EnvParams, key, batch: int, near_shar
         near = reachable_poses(env_params, episode[:num_near], jax.random.fold_in(k_pose, 1), within=success)
         pose = pose.at[:num_near].set(near)
     obs = jax.vmap(actor.env.observation_at, in_axes=(None, 0, None, 0, None))(env_params, episode, 0, pose, 0)
-    expert = geodesic.expert_for(success)
+    expert = actor.env.expert_config()
     fields = env_params.pool.fields[episode, 0]
     offset = jax.vmap(lambda f, p: geodesic.best_heading_offset(f, p, expert))(fields, pose)
     distance = jax.vmap(lambda f, p: geodesic.distance_at(f, p[:2]))(fields, pose)

@@ -185,3 +185,14 @@ def test_the_env_expert_takes_its_forward_slack_from_the_config():
     assert navenv.NavEnv(navenv.EnvConfig(panorama=PANO), 64).expert_config().forward_slack == 0.01
     with pytest.raises(ValueError, match="expert_forward_slack must lie in"):
         navenv.EnvConfig(expert_forward_slack=0.25)
+
+
+def test_the_env_expert_takes_its_stop_margin_from_the_config():
+    deep = navenv.NavEnv(navenv.EnvConfig(panorama=PANO, expert_stop_margin=0.5), 64)
+    assert deep.expert_config().stop_radius == pytest.approx(0.5)
+    assert navenv.NavEnv(navenv.EnvConfig(panorama=PANO), 64).expert_config().stop_radius == pytest.approx(0.8)
+    assert navenv.NavEnv(navenv.EnvConfig(panorama=PANO, success_distance=1.5), 64).expert_config().stop_radius == \
+        pytest.approx(1.3)
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="expert_stop_margin must lie in"):
+            navenv.EnvConfig(expert_stop_margin=bad)
