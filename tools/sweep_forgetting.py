@@ -8,7 +8,7 @@ Every dataset is evaluated at every p in the same batches (`evaluate.batch.evalu
 each env carries its own p; p = 0 forgets nothing, the same as forgetting off), with the same
 randomness for an episode at every p.  `--chunk` counts episode-fraction pairs.
 Writes into --out:
-  sweep.json  per dataset and p: the `metrics.summarise` summary (SR, SPL, PR, PPL with 95 %
+  sweep.json  the code's commit, the checkpoint, the seed and the overrides; per dataset and p: the `metrics.summarise` summary (SR, SPL, PR, PPL with 95 %
               confidence intervals, steps, ...) plus the mean number of nodes and forgotten nodes;
   sweep.md    a markdown table, one row per p, SR / PR and SPL / PPL columns per dataset (%);
   sweep.png   SR / PR and SPL / PPL against p, one line per dataset.
@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 
 from memonav_jax.cli import entry_point, error_exit, parse_with_overrides, refusing  # noqa: E402
 from memonav_jax.env import metrics  # noqa: E402
+from memonav_jax.provenance import code_commit  # noqa: E402
 
 
 def parse_args(argv) -> argparse.Namespace:
@@ -166,8 +167,8 @@ def sweep_figure(datasets: dict):
 def write_outputs(args, datasets: dict) -> list[Path]:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    record = {"checkpoint": str(args.checkpoint), "step": args.step, "seed": args.seed, "greedy": args.greedy,
-              "limit": args.limit,
+    record = {"checkpoint": str(args.checkpoint), "step": args.step, "commit": code_commit(), "seed": args.seed,
+              "greedy": args.greedy, "limit": args.limit,
               "overrides": list(args.overrides), "fractions": list(args.fractions), "datasets": datasets}
     paths = [out / "sweep.json", out / "sweep.md", out / "sweep.png"]
     paths[0].write_text(json.dumps(json_ready(record), indent=1))

@@ -82,8 +82,9 @@ def test_resolve_steps_and_check_ids():
 
 
 @pytest.mark.slow
-def test_sweep_writes_json_table_and_figure(fake_run, tmp_path, capsys):
+def test_sweep_writes_json_table_and_figure(fake_run, tmp_path, capsys, monkeypatch):
     run, dataset = fake_run
+    monkeypatch.setenv("MEMONAV_COMMIT", "abc1234")
     out = tmp_path / "sweep"
     rc = sweep_forgetting.main(["--checkpoint", str(run), "--episodes", str(dataset), "--fractions", "0", "0.5",
                                 "--out", str(out), "--seed", "3"])
@@ -91,6 +92,7 @@ def test_sweep_writes_json_table_and_figure(fake_run, tmp_path, capsys):
     record = json.loads((out / "sweep.json").read_text())
     rows = record["datasets"]["val_easy"]["by_fraction"]
     assert [r["p"] for r in rows] == [0.0, 0.5] and record["seed"] == 3
+    assert record["commit"] == "abc1234", "the sweep records the code's commit ($MEMONAV_COMMIT here)"
     kept, halved = (r["summary"] for r in rows)
     assert halved["episodes"] == 2 and 0.0 <= halved["ppl"] <= 1.0 and halved["steps"] == MAX_STEPS
     assert halved["forgotten_nodes"] >= max(1.0, 0.5 * halved["nodes"] - 1), "p = 0.5 forgets ⌊N/2⌋ nodes"
