@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from memonav_jax.cli import entry_point, error_exit, parse_with_overrides
+from memonav_jax.evaluate import record as result_record
 
 # name -> agent overrides on top of the recipe (paper Table 1 rows, Table 2 ablations, ours)
 MODELS: dict[str, tuple[str, ...]] = {
@@ -243,7 +244,7 @@ def evaluate(exp: Experiment, model: str, dataset: str, training: dict, runner: 
         error_exit(f"evaluating {model} on {dataset} failed with exit status {status}", status=status or 1)
     result = json.loads(partial.read_text())
     result.update(model=model, dataset=dataset, training=training, evaluated_at_commit=git_commit())
-    path.write_text(json.dumps(result, indent=1))
+    result_record.write(path, result)
     partial.unlink()
 
 

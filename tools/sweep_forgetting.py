@@ -8,8 +8,9 @@ Every dataset is evaluated at every p in the same batches (`evaluate.batch.evalu
 each env carries its own p; p = 0 forgets nothing, the same as forgetting off), with the same
 randomness for an episode at every p.  `--chunk` counts episode-fraction pairs.
 Writes into --out:
-  sweep.json  the code's commit, the checkpoint, the seed and the overrides; per dataset and p: the `metrics.summarise` summary (SR, SPL, PR, PPL with 95 %
-              confidence intervals, steps, ...) plus the mean number of nodes and forgotten nodes;
+  sweep.json  the code's commit, the checkpoint, the seed and the overrides; per dataset and p:
+              the `metrics.summarise` summary (SR, SPL, PR, PPL with 95 % confidence intervals,
+              steps, ...) plus the mean number of nodes and forgotten nodes;
   sweep.md    a markdown table, one row per p, SR / PR and SPL / PPL columns per dataset (%);
   sweep.png   SR / PR and SPL / PPL against p, one line per dataset.
 """
@@ -17,7 +18,6 @@ Writes into --out:
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 
 from memonav_jax.cli import entry_point, error_exit, parse_with_overrides, refusing  # noqa: E402
 from memonav_jax.env import metrics  # noqa: E402
+from memonav_jax.evaluate import record as result_record  # noqa: E402
 from memonav_jax.provenance import code_commit  # noqa: E402
 
 
@@ -171,7 +172,7 @@ def write_outputs(args, datasets: dict) -> list[Path]:
               "greedy": args.greedy, "limit": args.limit,
               "overrides": list(args.overrides), "fractions": list(args.fractions), "datasets": datasets}
     paths = [out / "sweep.json", out / "sweep.md", out / "sweep.png"]
-    paths[0].write_text(json.dumps(json_ready(record), indent=1))
+    result_record.write(paths[0], json_ready(record))
     paths[1].write_text(markdown(datasets, args.fractions))
     fig = sweep_figure(datasets)
     fig.savefig(paths[2], bbox_inches="tight")

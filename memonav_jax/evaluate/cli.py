@@ -17,7 +17,6 @@ its policy: what a perfect planner scores under the same noise, and its action s
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -28,6 +27,7 @@ from tqdm import tqdm
 
 from memonav_jax.cli import XLA_FAILURE_STATUS, entry_point, error_exit, parse_with_overrides, refusing, xla_failure_message
 from memonav_jax.env import metrics
+from memonav_jax.evaluate import record as result_record
 from memonav_jax.provenance import code_commit
 
 
@@ -134,8 +134,7 @@ def main(argv=None) -> int:
            "commit": code_commit(), "seed": args.seed, "greedy": args.greedy,
            "noise": args.noise, "forget": cfg.agent.forget_fraction if cfg.agent.forgetting else 0.0,
            "config": configlib.to_dict(cfg), "datasets": results}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=1))
+    result_record.write(args.out, out)
     summaries = {name: r["summary"] for name, r in results.items()}
     from memonav_jax.evaluate.behaviour import behaviour_markdown_table
 
