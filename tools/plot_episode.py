@@ -14,6 +14,9 @@ sampled on the run's validation scenes with --seed).  For each chosen episode it
                            attention) and the current and goal panoramas;
   episode<ID>_ltm.png      the L2 change of the LTM output between consecutive steps with the goal
                            switches marked (paper appendix, "The Variation of the LTM");
+  episode<ID>_stop.png     the geodesic distance to the current goal with the STOPs chosen, and per
+                           step the policy's P(STOP) and the target-distance head's estimate against
+                           its label (is STOP reading the goal?);
   episode<ID>.gif / .mp4   with --gif / --mp4, the episode animated over at most --max-frames
                            evenly spread steps (mp4 needs imageio-ffmpeg).
 """
@@ -232,6 +235,35 @@ def ltm_figure(traj, i: int, name: str):
     return fig
 
 
+def stop_figure(traj, i: int, name: str, success_distance: float):
+    """Above: the geodesic distance to the current goal, the success radius and the steps where the
+    agent chose STOP.  Below: the policy's P(STOP), and the target-distance head's estimate against
+    its label max(1 − d/2, 0).  Goal switches as green lines in both."""
+    from memonav_jax.env.geodesic import STOP
+
+    trace = traj.stop_trace(i)
+    steps = np.arange(trace["goal_distance"].size)
+    stops = steps[traj.action[: steps.size, i] == STOP]
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 4.8), dpi=100, sharex=True)
+    top.plot(steps, trace["goal_distance"], color="tab:blue", linewidth=1.2, label="geodesic distance")
+    top.axhline(success_distance, color="tab:gray", linestyle=":", linewidth=1.0, label="success radius")
+    top.scatter(stops, trace["goal_distance"][stops], color="tab:red", zorder=3, s=18, label="STOP")
+    top.set_ylabel("to the goal (m)")
+    bottom.plot(steps, trace["stop_prob"], color="tab:red", linewidth=1.2, label="P(STOP)")
+    bottom.plot(steps, trace["closeness"], color="tab:purple", linewidth=1.2, label="distance head")
+    bottom.plot(steps, trace["closeness_label"], color="tab:purple", linestyle="--", linewidth=1.0,
+                label="its label max(1 − d/2, 0)")
+    bottom.set_ylim(-0.02, 1.02)
+    bottom.set_xlabel("step t")
+    for ax in (top, bottom):
+        for t in traj.goal_switches(i):
+            ax.axvline(t, color="tab:green", linestyle="--", linewidth=1.0)
+        ax.legend(loc="upper right", fontsize=7)
+    top.set_title(f"{name}: what STOP reads", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
 def figure_pixels(fig) -> np.ndarray:
     """(H, W, 3) uint8 pixels of a drawn figure (closes it)."""
     fig.canvas.draw()
@@ -290,6 +322,7 @@ def write_episode(args, env, source: "EpisodeSource", traj, i: int, name: str, o
         fig = step_figure(scene, traj, i, t, *views[t], name)
         save_figure(fig, out / f"episode{episode}_step{t + 1:03d}.png", written)
     save_figure(ltm_figure(traj, i, name), out / f"episode{episode}_ltm.png", written)
+    save_figure(stop_figure(traj, i, name, env.config.success_distance), out / f"episode{episode}_stop.png", written)
     if movie_steps:
         frames = [figure_pixels(step_figure(scene, traj, i, t, *views[t], name, dpi=60)) for t in movie_steps]
         if args.gif:

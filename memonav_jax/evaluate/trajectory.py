@@ -30,7 +30,7 @@ from flax import struct
 from memonav_jax.acting.actor import Actor, RolloutCarry
 from memonav_jax.agent import policy
 from memonav_jax.agent.memory import GraphMemory
-from memonav_jax.env.navenv import EnvParams, NavEnv
+from memonav_jax.env.navenv import STOP, EnvParams, NavEnv
 from memonav_jax.evaluate.batch import episode_keys, step_keys
 
 END_MEASURES = ("episode/success", "episode/spl", "episode/progress", "episode/ppl",
@@ -43,7 +43,10 @@ class StepTrace:
 
     pose (E, 3) f32 [x, y, yaw]; goal_index, action, current (E,) int32; done (E,) bool latch;
     valid, forgotten (E, M) bool; adjacency (E, M, M) bool; goal_attention (E, M) f32;
-    ltm (E, D) f32 the LTM (global node) output; node_xy (E, M, 2) f32, NaN on empty slots.
+    ltm (E, D) f32 the LTM (global node) output; node_xy (E, M, 2) f32, NaN on empty slots;
+    goal_distance (E,) f32 the geodesic distance to the current goal where the action is chosen;
+    stop_prob (E,) f32 the policy's probability of STOP; closeness (E,) f32 the target-distance
+    head's estimate, sigmoid(distance_logit), of its label max(1 − goal_distance / 2, 0).
     """
 
     pose: jnp.ndarray
@@ -57,6 +60,9 @@ class StepTrace:
     goal_attention: jnp.ndarray
     ltm: jnp.ndarray
     node_xy: jnp.ndarray
+    goal_distance: jnp.ndarray
+    stop_prob: jnp.ndarray
+    closeness: jnp.ndarray
 
 
 @struct.dataclass
@@ -75,7 +81,8 @@ class Trajectory:
 
     Per step: pose (T, E, 3), goal_index (T, E), action (T, E), done (T, E) bool latch,
     valid / forgotten (T, E, M) bool, adjacency (T, E, M, M) bool, current (T, E),
-    goal_attention (T, E, M), ltm (T, E, D), node_xy (T, E, M, 2) (NaN on empty slots).
+    goal_attention (T, E, M), ltm (T, E, D), node_xy (T, E, M, 2) (NaN on empty slots),
+    goal_distance / stop_prob / closeness (T, E) (`StepTrace`).
     Per env: episode_ids (E,) pool indices, scene_index (E,), num_goals (E,), start (E, 3),
     goals (E, K, 3), final_pose (E, 3), measures {name: (E,)} ('episode/...' of `END_MEASURES`).
     """
@@ -91,6 +98,9 @@ class Trajectory:
     goal_attention: np.ndarray
     ltm: np.ndarray
     node_xy: np.ndarray
+    goal_distance: np.ndarray
+    stop_prob: np.ndarray
+    closeness: np.ndarray
     episode_ids: np.ndarray
     scene_index: np.ndarray
     num_goals: np.ndarray
@@ -129,6 +139,15 @@ class Trajectory:
         i = self._check_env(i)
         goal = self.goal_index[: self.episode_length(i), i]
         return np.flatnonzero(goal[1:] != goal[:-1]) + 1
+
+    def stop_trace(self, i: int) -> dict[str, np.ndarray]:
+        """Env i's STOP signals over its L steps, (L,) each: goal_distance (m), stop_prob,
+        closeness (the head's estimate) and its label max(1 − goal_distance / 2, 0)."""
+        i = self._check_env(i)
+        length = self.episode_length(i)
+        distance = self.goal_distance[:length, i]
+        return {"goal_distance": distance, "stop_prob": self.stop_prob[:length, i],
+                "closeness": self.closeness[:length, i], "closeness_label": np.maximum(1.0 - distance / 2.0, 0.0)}
 
     def ltm_change(self, i: int) -> np.ndarray:
         """(L − 1,) L2 norm of the LTM output's change from step t−1 to t, t = 1 .. L−1, in env i."""
@@ -170,6 +189,8 @@ def _trace(state, action, out: policy.PolicyOutput, agent_state: policy.AgentSta
         pose=state.episode.pose, goal_index=state.episode.goal_index, action=action, done=done,
         valid=mem.valid, adjacency=mem.adjacency, current=mem.current, forgotten=mem.forgotten,
         goal_attention=out.goal_attention, ltm=out.ltm_out, node_xy=node_xy,
+        goal_distance=state.info["distance"], stop_prob=jax.nn.softmax(out.logits, axis=-1)[:, STOP],
+        closeness=jax.nn.sigmoid(out.distance_logit),
     )
 
 

@@ -1,7 +1,8 @@
 """The episode recorder: shapes, memory invariants (forgotten ⊆ valid, edges on valid nodes,
 attention 0 on forgotten nodes), node positions vs a step-by-step reference, the done latch
 against the latched measures, determinism, re-rendered views, argument checks and the host
-helpers (episode length, path, goal switches, LTM change) on a hand-made record."""
+helpers (episode length, path, goal switches, LTM change, STOP trace) on a hand-made record, and
+the STOP signals (P(STOP), the geodesic distance, the distance head's estimate)."""
 
 import dataclasses
 
@@ -57,11 +58,27 @@ def test_shapes(setup):
     assert traj.num_steps == t and traj.num_envs == e
     expected = dict(pose=(t, e, 3), goal_index=(t, e), action=(t, e), done=(t, e), valid=(t, e, m),
                     adjacency=(t, e, m, m), current=(t, e), forgotten=(t, e, m), goal_attention=(t, e, m),
-                    ltm=(t, e, d), node_xy=(t, e, m, 2), final_pose=(e, 3), goals=(e, 1, 3))
+                    ltm=(t, e, d), node_xy=(t, e, m, 2), goal_distance=(t, e), stop_prob=(t, e), closeness=(t, e),
+                    final_pose=(e, 3), goals=(e, 1, 3))
     for name, shape in expected.items():
         assert getattr(traj, name).shape == shape, name
     np.testing.assert_array_equal(traj.episode_ids, IDS)
     np.testing.assert_allclose(traj.start, np.asarray(setup["params"].pool.start)[IDS])
+
+
+@pytest.mark.slow
+def test_stop_signals(setup, stopping):
+    """P(STOP) follows the STOP bias; the distance is the env's geodesic one and starts at the
+    episode's; the head's estimate is a probability."""
+    walking = setup["walking"]
+    assert np.all(walking.stop_prob < 1e-9) and np.all(stopping.stop_prob[0] > 0.999)
+    first_goal = np.asarray(setup["params"].pool.goals)[IDS, 0, :2]
+    start = np.asarray(setup["params"].pool.start)[IDS, :2]
+    assert np.all(walking.goal_distance[0] >= np.linalg.norm(first_goal - start, axis=-1) - 1e-3), \
+        "the geodesic is never shorter than the straight line"
+    assert np.all((walking.closeness > 0) & (walking.closeness < 1))
+    trace = walking.stop_trace(0)
+    np.testing.assert_allclose(trace["closeness_label"], np.maximum(1 - walking.goal_distance[:, 0] / 2, 0))
 
 
 @pytest.mark.slow
@@ -183,7 +200,8 @@ def hand_made(goal_index, done, ltm) -> trajectory.Trajectory:
         pose=pose, goal_index=np.asarray(goal_index)[:, None], action=np.ones((t, 1), np.int32),
         done=np.asarray(done)[:, None], valid=zeros(2).astype(bool), adjacency=zeros(2, 2).astype(bool),
         current=np.zeros((t, 1), np.int32), forgotten=zeros(2).astype(bool), goal_attention=zeros(2),
-        ltm=np.asarray(ltm, np.float32)[:, None], node_xy=zeros(2, 2), episode_ids=np.array([0]),
+        ltm=np.asarray(ltm, np.float32)[:, None], node_xy=zeros(2, 2), goal_distance=np.linspace(3, 0.5, t)[:, None],
+        stop_prob=np.linspace(0, 1, t)[:, None], closeness=np.full((t, 1), 0.5), episode_ids=np.array([0]),
         scene_index=np.array([0]), num_goals=np.array([3]), start=pose[0], goals=np.zeros((1, 3, 3)),
         final_pose=np.array([[9.0, 1.0, 0.0]], np.float32), measures={})
 
@@ -195,6 +213,10 @@ def test_host_helpers_on_a_hand_made_record():
     np.testing.assert_array_equal(traj.goal_switches(0), [2, 4])
     np.testing.assert_allclose(traj.ltm_change(0), [5.0, 0.0, 5.0, np.sqrt(2)])
     np.testing.assert_allclose(traj.path(0), [[0, 0], [1, 0], [2, 0], [3, 0], [4, 0], [9, 1]])
+    trace = traj.stop_trace(0)
+    assert {k: v.shape for k, v in trace.items()} == dict.fromkeys(trace, (5,))
+    np.testing.assert_allclose(trace["goal_distance"], np.linspace(3, 0.5, 6)[:5])
+    np.testing.assert_allclose(trace["closeness_label"], [0, 0, 0, 0.25, 0.5])
     never = dataclasses.replace(traj, done=np.zeros((6, 1), bool))
     assert never.episode_length(0) == 6
     with pytest.raises(ValueError, match="env index"):

@@ -35,12 +35,12 @@ def test_plot_episode_writes_pictures_and_animation(fake_run, tmp_path, capsys):
     assert rc == 0, capsys.readouterr().err
     for episode in (0, 1):
         for name in (f"episode{episode}_step004.png", f"episode{episode}_step{MAX_STEPS:03d}.png",
-                     f"episode{episode}_ltm.png"):
+                     f"episode{episode}_ltm.png", f"episode{episode}_stop.png"):
             assert_png(out / name)
         with Image.open(out / f"episode{episode}.gif") as gif:
             assert gif.n_frames == 5
     assert sorted(p.name for p in out.glob("*.png")) == sorted(
-        f"episode{e}_{kind}.png" for e in (0, 1) for kind in ("step004", f"step{MAX_STEPS:03d}", "ltm"))
+        f"episode{e}_{kind}.png" for e in (0, 1) for kind in ("step004", f"step{MAX_STEPS:03d}", "ltm", "stop"))
     if not (out / "episode0.mp4").is_file():
         assert "imageio-ffmpeg" in capsys.readouterr().err
 
