@@ -248,6 +248,8 @@ class StopTally:
     bucket_steps:   (B, 4) int, steps per distance bucket (`DISTANCE_BUCKETS`).
     bucket_p_stop:  (B, 4) float, the policy's P(STOP) summed over those steps.
     bucket_stops:   (B, 4) int, STOP actions chosen in those steps.
+    bucket_closeness: (B, 4) float, the target-distance head's estimate of max(1 − d/2, 0) summed
+                    over those steps (0 where no estimate is given, e.g. the expert).
     """
 
     calls: np.ndarray
@@ -257,6 +259,7 @@ class StopTally:
     bucket_steps: np.ndarray
     bucket_p_stop: np.ndarray
     bucket_stops: np.ndarray
+    bucket_closeness: np.ndarray
 
 
 def empty_stop_tally(num_envs: int, xp=jnp) -> StopTally:
@@ -264,7 +267,8 @@ def empty_stop_tally(num_envs: int, xp=jnp) -> StopTally:
     counts = xp.zeros((num_envs,), xp.int32)
     flags = xp.zeros((num_envs,), bool)
     buckets = xp.zeros((num_envs, len(DISTANCE_BUCKETS)), xp.int32)
-    return StopTally(counts, counts, flags, flags, buckets, buckets.astype(xp.float32), buckets)
+    sums = buckets.astype(xp.float32)
+    return StopTally(counts, counts, flags, flags, buckets, sums, buckets, sums)
 
 
 def distance_buckets(distance):
@@ -274,10 +278,14 @@ def distance_buckets(distance):
     return index[..., None] == xp.arange(len(DISTANCE_BUCKETS))
 
 
-def tally_stops(tally: StopTally, stop_prob, stopped, distance, success_radius: float, valid) -> StopTally:
+def tally_stops(tally: StopTally, stop_prob, stopped, distance, success_radius: float, valid,
+                closeness=None) -> StopTally:
     """Adds one step of B envs: P(STOP) (B,), STOP chosen (B,) bool, geodesic distance to the current
-    goal where the action was chosen (B,) metres, and (B,) bool `valid` (steps of a running episode)."""
+    goal where the action was chosen (B,) metres, (B,) bool `valid` (steps of a running episode) and
+    optionally the target-distance head's estimate (B,) in [0, 1] (None adds 0)."""
     xp = _xp(tally.calls, stop_prob, distance)
+    if closeness is None:
+        closeness = xp.zeros(xp.shape(stop_prob), xp.float32)
     valid = xp.asarray(valid, bool)
     chosen = xp.asarray(stopped, bool) & valid
     within = (xp.asarray(distance) < success_radius) & valid
@@ -290,6 +298,7 @@ def tally_stops(tally: StopTally, stop_prob, stopped, distance, success_radius: 
         bucket_steps=tally.bucket_steps + bucket,
         bucket_p_stop=tally.bucket_p_stop + xp.where(bucket, xp.asarray(stop_prob)[..., None], 0.0),
         bucket_stops=tally.bucket_stops + (bucket & chosen[..., None]),
+        bucket_closeness=tally.bucket_closeness + xp.where(bucket, xp.asarray(closeness)[..., None], 0.0),
     )
 
 
@@ -310,6 +319,8 @@ def stop_summary(tally: StopTally, stop_distance, stop_mask) -> dict:
                        stop/near the denominator.
       stop/p_stop_<b>  mean policy P(STOP) over the steps of distance bucket <b>;
       stop/freq_<b>    share of those steps where STOP was chosen;  stop/steps_<b> their count.
+      stop/closeness_<b>  mean target-distance head estimate over those steps (its label is
+                       max(1 − d/2, 0): 0.75–1 below 0.5 m, 0.5–0.75, 0–0.5, 0 beyond 2 m);
       stop/distance_mean, stop/distance_p5, _p50, _p95   of the counted stop distances;
                        stop/stops their count.
     """
@@ -323,10 +334,12 @@ def stop_summary(tally: StopTally, stop_distance, stop_mask) -> dict:
     }
     steps = xp.sum(tally.bucket_steps, axis=0)
     p_stop, stops = xp.sum(tally.bucket_p_stop, axis=0), xp.sum(tally.bucket_stops, axis=0)
+    closeness = xp.sum(tally.bucket_closeness, axis=0)
     for i, name in enumerate(DISTANCE_BUCKETS):
         out[f"stop/p_stop_{name}"] = _ratio(p_stop[i], steps[i])
         out[f"stop/freq_{name}"] = _ratio(stops[i], steps[i])
         out[f"stop/steps_{name}"] = steps[i]
+        out[f"stop/closeness_{name}"] = _ratio(closeness[i], steps[i])
     out.update(stop_distance_stats(stop_distance, stop_mask))
     return out
 
@@ -347,21 +360,24 @@ def stop_distance_stats(stop_distance, stop_mask) -> dict:
     return out
 
 
-def stop_diagnostics(stop_prob, stopped, distance, success_radius: float, valid) -> dict:
+def stop_diagnostics(stop_prob, stopped, distance, success_radius: float, valid, closeness=None) -> dict:
     """The `stop_summary` scalars of a (T, B) training segment.
 
     stop_prob: (T, B) policy P(STOP); stopped: (T, B) bool, STOP chosen; distance: (T, B) geodesic
-    metres to the current goal where the action was chosen; valid: (T, B) bool, steps that count.
-    Recall counts each env column as one episode (exact when no env starts a new episode inside the
-    segment); the stop distances are those of every valid STOP call.  Jittable.
+    metres to the current goal where the action was chosen; valid: (T, B) bool, steps that count;
+    closeness: optional (T, B) target-distance head estimate.  Recall counts each env column as one
+    episode (exact when no env starts a new episode inside the segment); the stop distances are those
+    of every valid STOP call.  Jittable.
     """
-    shapes = {name: np.shape(x) for name, x in (("stop_prob", stop_prob), ("stopped", stopped),
-                                                 ("distance", distance), ("valid", valid))}
+    arrays = (("stop_prob", stop_prob), ("stopped", stopped), ("distance", distance), ("valid", valid))
+    if closeness is not None:
+        arrays += (("closeness", closeness),)
+    shapes = {name: np.shape(x) for name, x in arrays}
     if len(set(shapes.values())) != 1 or len(shapes["stop_prob"]) != 2:
-        raise ValueError(f"stop_diagnostics needs four (T, B) arrays of one shape, got {shapes}")
+        raise ValueError(f"stop_diagnostics needs (T, B) arrays of one shape, got {shapes}")
     xp = _xp(stop_prob, stopped, distance, valid)
     per_step = tally_stops(empty_stop_tally(shapes["stop_prob"][1], xp), stop_prob, stopped, distance,
-                           success_radius, valid)  # every field broadcast to (T, B, ...)
+                           success_radius, valid, closeness)  # every field broadcast to (T, B, ...)
     tally = jax.tree.map(lambda x: x.any(axis=0) if x.dtype == bool else x.sum(axis=0), per_step)
     chosen = xp.asarray(stopped, bool) & xp.asarray(valid, bool)
     return stop_summary(tally, xp.asarray(distance).reshape(-1), chosen.reshape(-1))
@@ -518,16 +534,16 @@ def stop_markdown_table(rows: Mapping[str, Mapping], digits: int = 2) -> str:
         raise ValueError("rows is empty; pass {dataset name: stop summary}")
     spans = " / ".join(("< 0.5", "0.5–1", "1–2", "> 2"))
     header = ["Dataset", "STOP precision", "STOP recall", f"P(STOP) {spans} m", f"STOP chosen {spans} m",
-              "stop distance mean (p5 / p50 / p95) m"]
+              "stop distance mean (p5 / p50 / p95) m", f"distance head {spans} m"]
     number = lambda value: "–" if value is None else f"{float(value):.{digits}f}"
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name, summary in rows.items():
         missing = sorted({"stop/precision", "stop/recall", "stop/distance_mean"} - set(summary))
         if missing:
             raise ValueError(f"row {name!r} has no {missing}; rows must come from stop_summary()")
-        by_bucket = lambda kind: " / ".join(number(summary[f"stop/{kind}_{b}"]) for b in DISTANCE_BUCKETS)
+        by_bucket = lambda kind: " / ".join(number(summary.get(f"stop/{kind}_{b}")) for b in DISTANCE_BUCKETS)
         spread = " / ".join(number(summary[f"stop/distance_p{q}"]) for q in STOP_PERCENTILES)
         cells = [number(summary["stop/precision"]), number(summary["stop/recall"]), by_bucket("p_stop"),
-                 by_bucket("freq"), f"{number(summary['stop/distance_mean'])} ({spread})"]
+                 by_bucket("freq"), f"{number(summary['stop/distance_mean'])} ({spread})", by_bucket("closeness")]
         lines.append("| " + " | ".join([name, *cells]) + " |")
     return "\n".join(lines)

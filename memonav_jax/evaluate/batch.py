@@ -26,7 +26,8 @@ RESULT_NAMES = {"success": "sr", "spl": "spl", "progress": "pr", "ppl": "ppl", "
                 "goals_reached": "goals_reached", "path_length": "path_length", "steps": "steps"}
 
 LATCHED = ("episode/goals_reached", "episode/path_length", "episode/steps")
-STOP_FIELDS = ("calls", "hits", "came_within", "stopped_within", "bucket_steps", "bucket_p_stop", "bucket_stops")
+STOP_FIELDS = ("calls", "hits", "came_within", "stopped_within", "bucket_steps", "bucket_p_stop", "bucket_stops",
+               "bucket_closeness")
 
 
 @struct.dataclass
@@ -96,11 +97,13 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
         if expert:
             action, agent_state = jax.vmap(env.expert_action, in_axes=(None, 0))(env_params, c.env_state), c.agent_state
             stop_prob = (action == STOP).astype(jnp.float32)
+            closeness = None  # the expert has no target-distance head
         else:
             action, _, _, _, out, agent_state = actor.act(variables, loc_variables, c, net_key, greedy=greedy,
                                                           forgetting=forgetting, goal_table=table,
                                                           sample_keys=sample_keys, forget_fraction=forget_fraction)
             stop_prob = jax.nn.softmax(out.logits, axis=-1)[:, STOP]
+            closeness = jax.nn.sigmoid(out.distance_logit)
         nxt = jax.vmap(env.step, in_axes=(None, 0, 0, None))(env_params, c.env_state, action, False)
         running = ~rec.done
         first = nxt.done & running
@@ -113,7 +116,8 @@ def run_episodes(actor: Actor, variables, loc_variables, env_params: EnvParams, 
             nodes=latch(jax.vmap(graph_memory.num_nodes)(mem), rec.nodes),
             forgotten=latch(jax.vmap(graph_memory.num_forgotten)(mem), rec.forgotten),
             done=rec.done | nxt.done,
-            stops=metrics.tally_stops(rec.stops, stop_prob, stopped, distance, env.config.success_distance, running),
+            stops=metrics.tally_stops(rec.stops, stop_prob, stopped, distance, env.config.success_distance, running,
+                                      closeness),
             ended_by_stop=rec.ended_by_stop | (first & stopped),
             stop_distance=jnp.where(first & stopped, distance, rec.stop_distance),
             actions=behaviour.tally_actions(rec.actions, action, c.agent_state.prev_action,
@@ -216,7 +220,8 @@ def stop_summary(results: dict) -> dict:
     counts = {"stop/precision": "stop/calls", "stop/recall": "stop/near", "stop/distance_mean": "stop/stops",
               **{f"stop/distance_p{q}": "stop/stops" for q in metrics.STOP_PERCENTILES}}
     for bucket in metrics.DISTANCE_BUCKETS:
-        counts[f"stop/p_stop_{bucket}"] = counts[f"stop/freq_{bucket}"] = f"stop/steps_{bucket}"
+        for kind in ("p_stop", "freq", "closeness"):
+            counts[f"stop/{kind}_{bucket}"] = f"stop/steps_{bucket}"
     return {key: (None if key in counts and int(summary[counts[key]]) == 0
                   else int(value) if key in counts.values() else float(value))
             for key, value in summary.items()}

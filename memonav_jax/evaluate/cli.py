@@ -3,8 +3,8 @@
 Evaluates every episode of each dataset in parallel (chunked), the episode loop jitted, and
 writes per-dataset metrics (SR, SPL, PR, PPL and the reference code's PPL, with 95 % confidence
 intervals, mean steps, nodes and forgotten nodes; the STOP diagnostics "stop/..." of
-`evaluate.batch.stop_summary`: STOP precision and recall, P(STOP) by distance to the goal, the
-distance at which episodes stop; the behaviour "actions/..." and "end/..." of `evaluate.behaviour`:
+`evaluate.batch.stop_summary`: STOP precision and recall, P(STOP) and the target-distance head's
+estimate by distance to the goal, the distance at which episodes stop; the behaviour "actions/..." and "end/..." of `evaluate.behaviour`:
 the share of each action, the forward steps that did not move the agent, the turns that undo
 the turn before them, how episodes ended) plus
 per-episode records; prints three markdown tables (navigation metrics, STOP diagnostics, behaviour;

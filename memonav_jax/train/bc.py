@@ -49,13 +49,15 @@ def imitation_parts(out, labels, records, stop_weight: float, stop_calibrated: b
     return parts
 
 
-def stop_parts(actor: Actor, env_params: EnvParams, records, logits, stopped) -> dict:
-    """`metrics.stop_diagnostics` (stop/...) of the policy's P(STOP) along a segment (T, B):
-    logits (T, B, A); stopped (T, B) bool, where STOP was the action that counts as chosen."""
+def stop_parts(actor: Actor, env_params: EnvParams, records, out, stopped) -> dict:
+    """`metrics.stop_diagnostics` (stop/...) of the policy's P(STOP) and the target-distance head's
+    estimate along a segment (T, B): out the `PolicyOutput` (T, B, ...); stopped (T, B) bool, where
+    STOP was the action that counts as chosen."""
     distance = imitation.segment_distance(actor, env_params, records)
-    stop_prob = jax.lax.stop_gradient(jax.nn.softmax(logits)[..., STOP])
+    stop_prob = jax.lax.stop_gradient(jax.nn.softmax(out.logits)[..., STOP])
+    closeness = jax.lax.stop_gradient(jax.nn.sigmoid(out.distance_logit))
     return env_metrics.stop_diagnostics(stop_prob, stopped, distance, actor.env.config.success_distance,
-                                        jnp.ones_like(stopped, bool))
+                                        jnp.ones_like(stopped, bool), closeness)
 
 
 def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig | DAggerConfig, env_params: EnvParams, start,
@@ -70,7 +72,7 @@ def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig | DAggerConfi
     out = actor.replay(variables, env_params, start, records, key, train=train, loc_variables=state.loc_variables,
                        train_vis=cfg.vis_lr_scale > 0, drop_prev=hidden)
     parts = imitation_parts(out, records.action, records, cfg.stop_weight, cfg.stop_calibrated)
-    parts.update(stop_parts(actor, env_params, records, out.logits, jnp.argmax(out.logits, -1) == STOP))
+    parts.update(stop_parts(actor, env_params, records, out, jnp.argmax(out.logits, -1) == STOP))
     total = parts["action_ce"] + cfg.aux_coef * (parts["have_been"] + parts["distance"])
     return total + bearing_term(parts, actor, env_params, records, out, cfg.bearing_coef), parts
 

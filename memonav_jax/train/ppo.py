@@ -39,7 +39,7 @@ def ppo_loss(params, state: TrainState, actor: Actor, cfg: PPOConfig, env_params
                        loc_variables=state.loc_variables, train_vis=cfg.vis_lr_scale > 0)
     parts = losses.ppo_losses(out.logits, out.value, records.action, records.log_prob, records.value,
                               advantages, returns, cfg.clip, cfg.value_clip)
-    parts.update(bc.stop_parts(actor, env_params, records, out.logits, records.action == STOP))
+    parts.update(bc.stop_parts(actor, env_params, records, out, records.action == STOP))
     weight = jnp.ones_like(records.reward)
     parts["have_been"], parts["distance"] = losses.auxiliary_losses(
         out.have_been_logit, out.distance_logit, records.have_been, records.target_score, weight)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from memonav_jax.env.metrics import (
+    DISTANCE_BUCKETS,
     EpisodeRecord,
     SummaryConfig,
     batch_from_records,
@@ -170,6 +171,20 @@ def test_stop_diagnostics_by_hand(backend):
     assert float(out["stop/stops"]) == 4 and float(out["stop/distance_mean"]) == pytest.approx(1.275)
     for key, value in (("p5", 0.315), ("p50", 0.9), ("p95", 2.76)):
         assert float(out[f"stop/distance_{key}"]) == pytest.approx(value, abs=1e-6), key
+    assert all(float(out[f"stop/closeness_{b}"]) == 0.0 for b in DISTANCE_BUCKETS), "no estimate given"
+
+
+def test_stop_diagnostics_average_the_head_estimate_by_bucket():
+    distance = np.array(STOP_DISTANCE, np.float32)
+    closeness = np.maximum(1.0 - distance / 2.0, 0.0)  # a perfect head: the label itself
+    out = stop_diagnostics(np.array(STOP_PROB), np.array(STOP_CHOSEN), distance, 1.0, np.array(STOP_VALID),
+                           closeness)
+    # valid steps per bucket (see the hand case above): < 0.5: 0.4, 0.4, 0.3; 0.5–1: 0.9, 0.7, 0.6;
+    # 1–2: 1.5, 1.2, 1.4; ≥ 2: 2.5, 3.0 (label 0)
+    for bucket, metres in (("lt_0.5m", (0.4, 0.4, 0.3)), ("0.5_1m", (0.9, 0.7, 0.6)), ("1_2m", (1.5, 1.2, 1.4)),
+                           ("gt_2m", (2.5, 3.0))):
+        expected = np.mean([max(1 - m / 2, 0) for m in metres])
+        assert float(out[f"stop/closeness_{bucket}"]) == pytest.approx(expected, abs=1e-6), bucket
 
 
 def test_stop_diagnostics_without_any_stop_stay_finite():
@@ -179,8 +194,11 @@ def test_stop_diagnostics_without_any_stop_stay_finite():
     assert float(out["stop/near"]) == 0 and float(out["stop/recall"]) == 0.0
     assert float(out["stop/stops"]) == 0 and float(out["stop/distance_p50"]) == 0.0
     assert float(out["stop/p_stop_gt_2m"]) == pytest.approx(0.3)
-    with pytest.raises(ValueError, match=r"four \(T, B\) arrays"):
+    with pytest.raises(ValueError, match=r"\(T, B\) arrays of one shape"):
         stop_diagnostics(np.zeros((2, 1)), np.zeros((2, 2), bool), np.zeros((2, 1)), 1.0, np.ones((2, 1), bool))
+    with pytest.raises(ValueError, match="closeness"):
+        stop_diagnostics(np.zeros((2, 1)), np.zeros((2, 1), bool), np.zeros((2, 1)), 1.0, np.ones((2, 1), bool),
+                         np.zeros((1, 2)))
 
 
 def test_stop_markdown_table():
@@ -191,7 +209,9 @@ def test_stop_markdown_table():
     assert lines[0].startswith("| Dataset | STOP precision | STOP recall | P(STOP) < 0.5 / 0.5–1 / 1–2 / > 2 m |")
     # the hand case above: precision 0.5; P(STOP) 0.7, 1/3, 1/3, 0.2; chosen 2/3, 0, 1/3, 0.5
     assert lines[2] == ("| hand | 0.50 | – | 0.70 / 0.33 / 0.33 / 0.20 | 0.67 / 0.00 / 0.33 / 0.50 "
-                        "| 1.27 (0.32 / 0.90 / 2.76) |")
+                        "| 1.27 (0.32 / 0.90 / 2.76) | 0.00 / 0.00 / 0.00 / 0.00 |")
+    older = {k: v for k, v in row.items() if "closeness" not in k}  # a summary written before the column
+    assert stop_markdown_table({"old": older}).splitlines()[2].endswith("| – / – / – / – |")
     with pytest.raises(ValueError, match="stop_summary"):
         stop_markdown_table({"x": {"stop/precision": 1.0}})
 
