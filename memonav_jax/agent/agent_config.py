@@ -22,6 +22,7 @@ Graph = Literal["gatv2", "gcn"]
 LTMMode = Literal["embedding", "recurrent", "none", "random_node", "mean_stm"]
 ComputeDtype = Literal["float32", "bfloat16"]
 ReplayChoice = Literal["auto", "scan"]
+DistanceLoss = Literal["mse", "bce"]
 VARIANTS = get_args(Variant)
 
 
@@ -72,6 +73,11 @@ class AgentConfig:
                       predicts (cos, sin) of the shortest path's direction relative to the agent's
                       heading (`geodesic.best_heading_offset`); trained where a stage's
                       `bearing_coef` > 0, never read by the policy.
+    distance_loss:    the target-distance head's loss against max(1 − d/2, 0): "mse" of its sigmoid
+                      (the reference, REFERENCE §8) | "bce", beyond the paper: binary cross-entropy
+                      with the score as a soft label.  Both are least where the sigmoid equals the
+                      score; MSE's gradient is damped by the sigmoid's slope, p(1 − p), which is
+                      ≈ 0.04 where the head predicts the far-away mean.
     """
 
     variant: Variant = "memonav"
@@ -108,6 +114,7 @@ class AgentConfig:
     direction_width: int = 64
     direction_near: bool = False
     bearing_head: bool = False
+    distance_loss: DistanceLoss = "mse"
 
     def __post_init__(self):
         configlib.check_choices(self, "agent")

@@ -31,17 +31,19 @@ def bc_optimizer(cfg: BCConfig) -> optax.GradientTransformation:
     return clipped_adam(cfg.max_grad_norm, cfg.lr, vis_lr_scale=cfg.vis_lr_scale)
 
 
-def imitation_parts(out, labels, records, stop_weight: float, stop_calibrated: bool = False) -> dict:
+def imitation_parts(out, labels, records, stop_weight: float, stop_calibrated: bool = False,
+                    distance_loss: str = "mse") -> dict:
     """Class-weighted CE of outputs (T, B, ...) against expert labels (T, B), the auxiliary losses,
     accuracy, per-action accuracy (acc/...) and the STOP share of the labels.  stop_calibrated: the
-    weighted CE sees the logits plus log(stop_weight) at STOP (see `BCConfig`)."""
+    weighted CE sees the logits plus log(stop_weight) at STOP (see `BCConfig`); distance_loss: the
+    target-distance head's loss (`AgentConfig.distance_loss`)."""
     weight = imitation.class_weights(labels, stop_weight)
     ones = jnp.ones_like(records.reward)
     seen = losses.stop_adjusted(out.logits, stop_weight) if stop_calibrated else out.logits
     parts = {"action_ce": losses.behaviour_cloning_loss(seen, labels, weight),
              "action_ce_unweighted": losses.behaviour_cloning_loss(out.logits, labels, ones)}
     parts["have_been"], parts["distance"] = losses.auxiliary_losses(
-        out.have_been_logit, out.distance_logit, records.have_been, records.target_score, ones)
+        out.have_been_logit, out.distance_logit, records.have_been, records.target_score, ones, distance_loss)
     parts["accuracy"] = (jnp.argmax(out.logits, -1) == labels).mean()
     parts["stop_share"] = (labels == STOP).mean()
     parts.update(env_metrics.per_action_accuracy(out.logits, labels, ones > 0))
@@ -71,7 +73,8 @@ def bc_loss(params, state: TrainState, actor: Actor, cfg: BCConfig | DAggerConfi
                                                cfg.prev_action_dropout if train else 0.0)
     out = actor.replay(variables, env_params, start, records, key, train=train, loc_variables=state.loc_variables,
                        train_vis=cfg.vis_lr_scale > 0, drop_prev=hidden)
-    parts = imitation_parts(out, records.action, records, cfg.stop_weight, cfg.stop_calibrated)
+    parts = imitation_parts(out, records.action, records, cfg.stop_weight, cfg.stop_calibrated,
+                            actor.cfg.distance_loss)
     parts.update(stop_parts(actor, env_params, records, out, jnp.argmax(out.logits, -1) == STOP))
     total = parts["action_ce"] + cfg.aux_coef * (parts["have_been"] + parts["distance"])
     return total + bearing_term(parts, actor, env_params, records, out, cfg.bearing_coef), parts

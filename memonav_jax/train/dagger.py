@@ -75,7 +75,8 @@ def dagger_loss(params, state: TrainState, actor: Actor, cfg: DAggerConfig, env_
                                                cfg.prev_action_dropout)
     out = actor.replay(variables, env_params, start, segment.records, key, train=True, remat=cfg.remat,
                        loc_variables=state.loc_variables, train_vis=cfg.vis_lr_scale > 0, drop_prev=hidden)
-    parts = bc.imitation_parts(out, segment.expert_action, segment.records, cfg.stop_weight, cfg.stop_calibrated)
+    parts = bc.imitation_parts(out, segment.expert_action, segment.records, cfg.stop_weight, cfg.stop_calibrated,
+                               actor.cfg.distance_loss)
     parts.update(bc.stop_parts(actor, env_params, segment.records, out, segment.learner_action == STOP))
     parts["value"] = 0.5 * jnp.square(out.value - returns).mean()
     total = (parts["action_ce"] + cfg.value_coef * parts["value"]

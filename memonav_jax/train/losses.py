@@ -49,16 +49,24 @@ def categorical_entropy(logits):
     return -jnp.sum(jnp.exp(logp) * logp, axis=-1)
 
 
-def auxiliary_losses(have_been_logit, distance_logit, have_been, target_score, weight):
-    """REFERENCE §8: BCE(have_been) and MSE(sigmoid(distance), score), averaged with `weight`.
+def auxiliary_losses(have_been_logit, distance_logit, have_been, target_score, weight,
+                     distance_loss: str = "mse"):
+    """REFERENCE §8: BCE(have_been) and MSE(sigmoid(distance), score), averaged with `weight`;
+    distance_loss="bce" puts BCE with the score as a soft label in the MSE's place
+    (`AgentConfig.distance_loss`).
 
     All arrays (T, B); weight (T, B) float32 (1 for steps that count).
     Returns (have_been_loss, distance_loss) scalars.
     """
+    if distance_loss not in ("mse", "bce"):
+        raise ValueError(f"distance_loss must be 'mse' or 'bce', got {distance_loss!r}")
     bce = optax.sigmoid_binary_cross_entropy(have_been_logit, have_been)
-    mse = jnp.square(jax.nn.sigmoid(distance_logit) - target_score)
+    if distance_loss == "bce":
+        distance = optax.sigmoid_binary_cross_entropy(distance_logit, target_score)
+    else:
+        distance = jnp.square(jax.nn.sigmoid(distance_logit) - target_score)
     denom = jnp.maximum(weight.sum(), 1.0)
-    return (bce * weight).sum() / denom, (mse * weight).sum() / denom
+    return (bce * weight).sum() / denom, (distance * weight).sum() / denom
 
 
 def bearing_loss(predicted, offset):

@@ -42,7 +42,8 @@ def ppo_loss(params, state: TrainState, actor: Actor, cfg: PPOConfig, env_params
     parts.update(bc.stop_parts(actor, env_params, records, out, records.action == STOP))
     weight = jnp.ones_like(records.reward)
     parts["have_been"], parts["distance"] = losses.auxiliary_losses(
-        out.have_been_logit, out.distance_logit, records.have_been, records.target_score, weight)
+        out.have_been_logit, out.distance_logit, records.have_been, records.target_score, weight,
+        actor.cfg.distance_loss)
     policy_terms = (parts["policy"] - cfg.entropy_coef * parts["entropy"]
                     + cfg.aux_coef * (parts["have_been"] + parts["distance"]))
     if expert_action is not None:

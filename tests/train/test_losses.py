@@ -81,6 +81,22 @@ def test_auxiliary_losses():
     assert float(dist) == pytest.approx((0.0 + 0.25) / 2, rel=1e-5)
 
 
+def test_the_distance_head_bce_takes_the_score_as_a_soft_label():
+    logit, score = jnp.array([[0.0, -3.0]]), jnp.array([[0.5, 0.2]])
+    _, dist = losses.auxiliary_losses(jnp.zeros((1, 2)), logit, jnp.zeros((1, 2)), score, jnp.ones((1, 2)), "bce")
+    p = jax.nn.sigmoid(logit)
+    expected = -(score * jnp.log(p) + (1 - score) * jnp.log(1 - p)).mean()
+    assert float(dist) == pytest.approx(float(expected), rel=1e-5)
+    # at a far-away prediction (p = 0.047) the soft-label BCE pulls 1 / (2 p (1 - p)) ≈ 11× harder than the MSE
+    grad = lambda kind: jax.grad(lambda z: losses.auxiliary_losses(
+        jnp.zeros((1, 1)), z, jnp.zeros((1, 1)), jnp.full((1, 1), 0.5), jnp.ones((1, 1)), kind)[1])(
+        jnp.full((1, 1), -3.0))
+    ratio = float(grad("bce")[0, 0] / grad("mse")[0, 0])
+    assert ratio == pytest.approx(1 / (2 * float(p[0, 1] * (1 - p[0, 1]))), rel=1e-4)
+    with pytest.raises(ValueError, match="'mse' or 'bce'"):
+        losses.auxiliary_losses(logit, logit, score, score, jnp.ones((1, 2)), "l1")
+
+
 def test_stop_weighted_ce_on_adjusted_logits_learns_the_unweighted_probabilities():
     """Fit one state's logits to labels drawn with probabilities p: a STOP weight w alone learns
     P(STOP) inflated w-fold (then renormalised); on `stop_adjusted` logits it learns p itself."""
