@@ -104,7 +104,7 @@ def bc_update(actor: Actor, cfg: BCConfig, env_params: EnvParams, state: TrainSt
     streams, records, stats = imitation.expert_clip(actor, state.loc_variables, env_params, streams, cfg.clip_len)
     seen = imitation.augment_goal_yaw(env_params, k_aug) if cfg.goal_yaw_augment else env_params
     grads, parts = jax.grad(bc_loss, has_aux=True)(state.params, state, actor, cfg, seen, start, records, k_loss)
-    parts["grad_norm"] = optax.global_norm(grads)
+    parts["grad_norm"] = optax.tree_utils.tree_norm(grads)
     state = apply_gradients(state, grads, bc_optimizer(cfg))
     metrics = {f"bc/{k}": v for k, v in parts.items()}
     metrics["bc/expert_success"] = stats.success / jnp.maximum(stats.count, 1.0)

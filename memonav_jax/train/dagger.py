@@ -115,7 +115,7 @@ def dagger_update(actor: Actor, cfg: DAggerConfig, env_params: EnvParams, state:
                                                            jax.random.fold_in(k_loss, REHEARSAL_KEY_ID))
         grads = jax.tree_util.tree_map(lambda g, r: g + cfg.rehearsal_coef * r, grads, rehearsal)
         parts.update({f"rehearsal/{k}": v for k, v in rehearsed.items()})
-    parts["grad_norm"] = optax.global_norm(grads)
+    parts["grad_norm"] = optax.tree_utils.tree_norm(grads)
     state = apply_gradients(state, grads, dagger_optimizer(cfg))
     metrics = {f"dagger/{k}": v for k, v in parts.items()}
     metrics["dagger/beta"] = beta

@@ -95,7 +95,7 @@ def ppo_update(actor: Actor, cfg: PPOConfig, env_params: EnvParams, state: Train
                                jax.tree_util.tree_map(take, records), take(advantages), take(returns), k,
                                mb_labels, expert_weight, warmup)
         grads = losses.zero_outside(grads, "critic", warmup)
-        parts["grad_norm"] = optax.global_norm(grads)
+        parts["grad_norm"] = optax.tree_utils.tree_norm(grads)
         return apply_gradients(st, grads, optimizer), parts
 
     def epoch(st, k):

@@ -138,7 +138,7 @@ def test_beta_one_reproduces_bc_on_the_same_episodes(setup, episodes_at_start, f
 @pytest.mark.slow
 def test_a_frozen_f_vis_gets_no_gradient_and_the_rest_does(frozen_bc_on_clip):
     _, (grads, _) = frozen_bc_on_clip
-    grads, norm = dict(grads), jax.jit(optax.global_norm)
+    grads, norm = dict(grads), jax.jit(optax.tree_utils.tree_norm)
     assert float(norm(grads.pop("visual_encoder"))) == 0.0
     assert float(norm(grads)) > 0.0
 
