@@ -70,15 +70,14 @@ def _mid_episode_start(cfg, variables, key) -> policy.AgentState:
 
 
 # One model per input the replay rebuilds from its tables: each LTM that is not recurrent
-# (embedding, none, the STM mean, excluded from the decoders), no memory (cnnlstm), VGM's map,
+# (embedding, none in VGM's map, the STM mean, excluded from the decoders), no memory (cnnlstm),
 # goal_match's similarity rows.  The ablations that only swap the working-memory network (gcn_wm,
 # dense GATv2) run that network per step under vmap and scan alike (tests/agent/test_graph.py
-# checks the networks).
+# checks the networks), so MemoNav without its LTM is VGM's case here (ltm none) with GATv2.
 PARALLEL_CONFIGS = {
     "memonav": variant_config("memonav", **SMALL),
     "vgm": variant_config("vgm", **SMALL),
     "cnnlstm": variant_config("cnnlstm", **SMALL),
-    "no_ltm": ablation_config("no_ltm", **SMALL),
     "mean_stm": ablation_config("mean_stm", **SMALL),
     "ltm_excluded": ablation_config("ltm_excluded", **SMALL),
     "goal_match": variant_config("memonav", goal_match=True, **SMALL),

@@ -265,14 +265,15 @@ def test_resume_may_not_change_a_finished_stage_or_go_below_the_checkpoint(unint
 
 
 @pytest.mark.slow
-def test_a_finished_run_resumes_with_a_stage_added_after_its_last_one(uninterrupted, tmp_path):
+def test_a_finished_run_resumes_with_a_stage_added_after_its_last_one(uninterrupted, resumed, tmp_path):
     job_lib.run(tiny_config("run.stages=[bc]", f"bc.updates={BC_UPDATES}", PLAIN), tmp_path, tensorboard=False)
     with pytest.raises(CheckpointError, match="bc.lr differ"):  # a stage that ran keeps its settings
         job_lib.Job(tiny_job(PLAIN, "bc.lr=1e-2"), tmp_path, resume=True, tensorboard=False)
     with pytest.raises(CheckpointError, match="run.stages differ"):  # stages come only after the last one
         job_lib.Job(tiny_config("run.stages=[ppo,bc]", f"bc.updates={BC_UPDATES}", PLAIN), tmp_path, resume=True,
                     tensorboard=False)
-    variables, loc = job_lib.run(tiny_job(PLAIN), tmp_path, resume=True, tensorboard=False)
+    # compiling ahead, PPO takes `resumed`'s programs (jitted on restored arrays, it would compile its own)
+    variables, loc = job_lib.run(tiny_job(), tmp_path, resume=True, tensorboard=False)
     assert_trees_equal((variables, loc), (uninterrupted.variables, uninterrupted.loc))  # as if run in one go
     assert latest_checkpoint(tmp_path) == LAST
 
