@@ -15,7 +15,9 @@ model) with the model's own agent settings (`MODELS`).  For each model, in `--ou
                                 not redone;
   table.md                      SR / SPL on 1-goal and PR / PPL on 2-, 3-, 4-goal with 95 %
                                 intervals, one row per model, from whatever JSON exists and was
-                                made by this recipe (another recipe's rows are listed, not mixed in).
+                                made by this recipe (another recipe's rows are listed, not mixed in);
+                                under it, what STOP reads in each of those results (STOP precision
+                                and recall, P(STOP) and the target-distance head per distance bucket).
 Models can be run one at a time (`--models vgm`); the table gathers them all.  A training
 stopped by `run.time_limit_s` is resumed by the next call and evaluated once it ends; a run made
 by another recipe is refused.  Every model after the first starts from the first run's pretrained
@@ -36,6 +38,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from memonav_jax.cli import entry_point, error_exit, parse_with_overrides
+from memonav_jax.env.metrics import stop_markdown_table
 from memonav_jax.evaluate import record as result_record
 
 # name -> agent overrides on top of the recipe (paper Table 1 rows, Table 2 ablations, ours)
@@ -260,10 +263,12 @@ def cell(summary: dict, key: str) -> str:
 
 def table(exp: Experiment, models: Sequence[str] = tuple(MODELS)) -> str:
     """The markdown table (paper Table 1 layout) from every evaluation JSON in `exp.out` trained by
-    this experiment's recipe; results of another recipe are listed under the table, not mixed in."""
+    this experiment's recipe; results of another recipe are listed under the table, not mixed in.
+    Under it, `stop_markdown_table` of those results, one row per (model, dataset), where their
+    summaries hold the STOP diagnostics."""
     head = "| model | env-steps | " + " | ".join(f"{name} {a.upper()} | {name} {b.upper()}"
                                                for name, _, a, b in TABLE_COLUMNS) + " |"
-    rows, left_out = [head, "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))], []
+    rows, left_out, stops = [head, "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))], [], {}
     for model in models:
         found = {d: json.loads(exp.result_path(model, d).read_text())
                  for _, d, _, _ in TABLE_COLUMNS if exp.result_path(model, d).exists()}
@@ -279,9 +284,12 @@ def table(exp: Experiment, models: Sequence[str] = tuple(MODELS)) -> str:
         for _, d, a, b in TABLE_COLUMNS:
             s = dataset_summary(found[d], d) if d in found else None
             cells += [cell(s, a), cell(s, b)] if s else ["—", "—"]
+            if s and "stop/precision" in s:
+                stops[f"{model}, {d}"] = s
         rows.append(f"| {model} | {training['env_steps'] / 1e6:.2f} M | " + " | ".join(cells) + " |")
     note = ["", "Left out: " + "; ".join(left_out) + "."] if left_out else []
-    return "\n".join(rows + note) + "\n"
+    stop_section = ["", "What STOP reads in each result:", "", stop_markdown_table(stops, digits=3)] if stops else []
+    return "\n".join(rows + note + stop_section) + "\n"
 
 
 def run(exp: Experiment, models: Sequence[str], datasets: Sequence[str], runner: Runner = subprocess_runner,

@@ -183,6 +183,26 @@ def test_table_has_one_row_per_model_with_intervals(tmp_path):
     assert lines[2].count("—") == 4  # 2- and 3-goal not evaluated
 
 
+
+def test_what_stop_reads_is_tabled_under_the_results_that_hold_it(tmp_path):
+    exp = experiment(tmp_path)
+    run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_4goal"], FakeRunner())
+    path = exp.result_path("vgm", "test_4goal")
+    result = json.loads(path.read_text())
+    buckets = ("lt_0.5m", "0.5_1m", "1_2m", "gt_2m")
+    result["datasets"]["test_4goal"]["summary"].update(
+        {"stop/precision": 0.25, "stop/recall": 0.75, "stop/distance_mean": 3.0, "stop/distance_p5": 0.5,
+         "stop/distance_p50": 2.5, "stop/distance_p95": 9.0,
+         **{f"stop/p_stop_{b}": p for b, p in zip(buckets, (0.3, 0.2, 0.1, 0.012))},
+         **{f"stop/freq_{b}": p for b, p in zip(buckets, (0.3, 0.2, 0.1, 0.01))},
+         **{f"stop/closeness_{b}": p for b, p in zip(buckets, (0.8, 0.6, 0.3, None))}})
+    path.write_text(json.dumps(result))
+    lines = compare.table(exp).strip().splitlines()
+    assert lines[5] == "What STOP reads in each result:"
+    rows = [x for x in lines[7:] if x.startswith("| ") and "---" not in x][1:]
+    assert rows == ["| vgm, test_4goal | 0.250 | 0.750 | 0.300 / 0.200 / 0.100 / 0.012 | 0.300 / 0.200 / 0.100 / "
+                    "0.010 | 3.000 (0.500 / 2.500 / 9.000) | 0.800 / 0.600 / 0.300 / – |"]
+
 def test_the_table_leaves_out_results_of_another_recipe(tmp_path):
     exp = experiment(tmp_path)
     run(exp, ["memonav", "vgm"], ["test_1goal_hard"], FakeRunner())
@@ -239,4 +259,5 @@ def test_quick_smoke_trains_and_evaluates_one_model(tmp_path):
     result = json.loads((out / "vgm__test_1goal_hard.json").read_text())
     assert result["datasets"]["test_1goal_hard"]["summary"]["episodes"] == 2
     assert result["training"]["env_steps"] > 0
-    assert "| vgm |" in (out / "table.md").read_text()
+    table = (out / "table.md").read_text()
+    assert "| vgm |" in table and "| vgm, test_1goal_hard | " in table  # with what STOP reads
