@@ -200,19 +200,27 @@ class Actor:
         return loc[:obs.current.rgb.shape[0]], loc[obs.current.rgb.shape[0]:]
 
     def policy_segment(self, variables, loc_variables, env_params, carry: RolloutCarry, key, length: int):
-        """`length` policy steps. Returns (carry, records (T, B), stats, last_value (B,))."""
+        """`length` policy steps. Returns (carry, records (T, B), stats, last_value (B,)).
+
+        The policy acts as the training replay of these records runs it: forgetting only with
+        agent.train_forgetting (the paper's forgetting module acts at test time only), so the
+        recorded log-probabilities are those of the policy PPO trains."""
         batch = carry.env_state.done.shape[0]
         table = self.goal_table(variables, env_params, length + 1, batch, loc_variables)
 
+        forgetting = self.cfg.forgetting_active(train=True)
+
         def body(c, k):
-            action, log_prob, value, loc, _, agent_state = self.act(variables, loc_variables, c, k, goal_table=table)
+            action, log_prob, value, loc, _, agent_state = self.act(variables, loc_variables, c, k, goal_table=table,
+                                                                    forgetting=forgetting)
             next_state = self.env_step(env_params, c.env_state, action)
             rec = self.record(c.env_state, loc, action, log_prob, value, next_state)
             return RolloutCarry(next_state, agent_state), (rec, EpisodeStats.of(next_state))
 
         keys = jax.random.split(key, length + 1)
         carry, (records, stats) = jax.lax.scan(body, carry, keys[:-1])
-        _, _, last_value, _, _, _ = self.act(variables, loc_variables, carry, keys[-1], goal_table=table)
+        _, _, last_value, _, _, _ = self.act(variables, loc_variables, carry, keys[-1], goal_table=table,
+                                             forgetting=forgetting)
         return carry, records, sum_stats(stats), last_value
 
     def expert_segment(self, loc_variables, env_params, env_state: NavState, length: int):

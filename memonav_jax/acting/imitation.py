@@ -58,6 +58,7 @@ def warm_start(actor: Actor, env_params: EnvParams, key, num_envs: int, max_phas
         return state
     phase = jax.random.randint(k_phase, (num_envs,), 0, max_phase)
     expert = jax.vmap(actor.env.expert_action, in_axes=(None, 0))
+    forgetting = actor.cfg.forgetting_active(train=True)  # as the replay that trains on the segment
 
     def body(s, t):
         moved = actor.env_step(env_params, s, expert(env_params, s), render=False)
@@ -100,10 +101,12 @@ def learner_segment(actor: Actor, variables, loc_variables, env_params: EnvParam
         raise ValueError(f"wrong_stop must be 'expert' or 'end', got {wrong_stop!r}")
     table = actor.goal_table(variables, env_params, length + 1, carry.env_state.done.shape[0], loc_variables)
     expert = jax.vmap(actor.env.expert_action, in_axes=(None, 0))
+    forgetting = actor.cfg.forgetting_active(train=True)  # as the replay that trains on the segment
 
     def body(c, k):
         k_act, k_mix = jax.random.split(k)
-        action, _, value, loc, out, agent_state = actor.act(variables, loc_variables, c, k_act, goal_table=table)
+        action, _, value, loc, out, agent_state = actor.act(variables, loc_variables, c, k_act, goal_table=table,
+                                                                 forgetting=forgetting)
         label = expert(env_params, c.env_state)
         use_expert = jax.random.uniform(k_mix, action.shape) < beta
         executed, wrong = mixed_action(action, label, use_expert, wrong_stop)
@@ -116,7 +119,8 @@ def learner_segment(actor: Actor, variables, loc_variables, env_params: EnvParam
 
     keys = jax.random.split(key, length + 1)
     carry, (segment, stats) = jax.lax.scan(body, carry, keys[:-1])
-    _, _, last_value, _, _, _ = actor.act(variables, loc_variables, carry, keys[-1], goal_table=table)
+    _, _, last_value, _, _, _ = actor.act(variables, loc_variables, carry, keys[-1], goal_table=table,
+                                          forgetting=forgetting)
     return actor.shard(carry), segment, sum_stats(stats), last_value
 
 

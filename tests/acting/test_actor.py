@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from memonav_jax import world
-from memonav_jax.acting import goal_cache
+from memonav_jax.acting import goal_cache, imitation
 from memonav_jax.acting.actor import Actor
 from memonav_jax.agent import policy
 from memonav_jax.agent.observation import Panorama
@@ -20,7 +20,10 @@ from tests.helpers import tiny_config
 
 @pytest.fixture(scope="module")
 def setup():
-    cfg = tiny_config("pool.kind=2goal", "pool.size=6")
+    # dropout off: train=True replays are deterministic; a threshold near 1 and p = 0.5: forgetting at
+    # test time would mask nodes within a short rollout
+    cfg = tiny_config("pool.kind=2goal", "pool.size=6", "agent.dropout=0", "agent.similarity_threshold=0.99999",
+                      "agent.forget_fraction=0.5")
     env = world.make_env(cfg)
     bank = world.scene_bank(cfg, "train")
     params = world.episode_params(env, bank, "2goal", 6, seed=3)
@@ -41,10 +44,10 @@ def initial_carry(actor, params, key, num_envs: int):
     return actor.initial_carry(params, key, num_envs)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def replayed_log_prob_and_value(actor, variables, params, start, records, key, loc_variables=None):
-    """The log-probabilities of the recorded actions and the values of `actor.replay` (train=False)."""
-    out = actor.replay(variables, params, start, records, key, train=False, loc_variables=loc_variables)
+@functools.partial(jax.jit, static_argnums=0, static_argnames="train")
+def replayed_log_prob_and_value(actor, variables, params, start, records, key, loc_variables=None, train=False):
+    """The log-probabilities of the recorded actions and the values of `actor.replay`."""
+    out = actor.replay(variables, params, start, records, key, train=train, loc_variables=loc_variables)
     log_prob = jnp.take_along_axis(jax.nn.log_softmax(out.logits), records.action[..., None], -1)[..., 0]
     return log_prob, out.value
 
@@ -90,17 +93,40 @@ def test_segment_embeddings_and_gradients_equal_per_step(setup, capacity):
 
 
 @pytest.mark.slow
-def test_replay_reproduces_the_rollout(setup):
+def test_the_training_replay_reproduces_the_rollout(setup):
+    """PPO's ratio is 1 before its first step: the rollout acts as the training replay (train=True,
+    forgetting off: agent.train_forgetting is) runs the policy, although the config has forgetting on."""
     cfg, actor, params, variables, loc_variables = setup
+    assert cfg.agent.forgetting and not cfg.agent.train_forgetting
     num_envs, length = 3, 12
     carry = initial_carry(actor, params, jax.random.PRNGKey(4), num_envs)
     start = carry.agent_state
     segment = jax.jit(actor.policy_segment, static_argnums=(5,))
-    _, records, _, _ = segment(variables, loc_variables, params, carry, jax.random.PRNGKey(5), length)
+    end, records, _, _ = segment(variables, loc_variables, params, carry, jax.random.PRNGKey(5), length)
     assert actor.goal_table(variables, params, length + 1, num_envs) is not None  # the rollout used the table
-    log_prob, value = replayed_log_prob_and_value(actor, variables, params, start, records, jax.random.PRNGKey(6))
+    nodes = end.agent_state.memory.valid.sum(-1)
+    assert int(nodes.max()) * cfg.agent.forget_fraction >= 1  # forgetting at test time would mask a node
+    assert not bool(end.agent_state.memory.forgotten.any())
+    log_prob, value = replayed_log_prob_and_value(actor, variables, params, start, records, jax.random.PRNGKey(6),
+                                                  train=True)
     np.testing.assert_allclose(log_prob, records.log_prob, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(value, records.value, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_dagger_learner_rollouts_do_not_forget_in_training(setup):
+    """DAgger's learner acts as its training replay runs the policy: no node forgotten (forgetting
+    is on in the config, off in training), and the replay gives the executed actions' log-probs."""
+    cfg, actor, params, variables, loc_variables = setup
+    carry = initial_carry(actor, params, jax.random.PRNGKey(4), 3)
+    segment = jax.jit(lambda c, k: imitation.learner_segment(actor, variables, loc_variables, params, c, k, 12,
+                                                             jnp.float32(0.0), "expert"))
+    end, labelled, _, _ = segment(carry, jax.random.PRNGKey(5))
+    assert int(end.agent_state.memory.valid.sum(-1).max()) * cfg.agent.forget_fraction >= 1
+    assert not bool(end.agent_state.memory.forgotten.any())
+    log_prob, _ = replayed_log_prob_and_value(actor, variables, params, carry.agent_state, labelled.records,
+                                              jax.random.PRNGKey(6), train=True)
+    np.testing.assert_allclose(log_prob, labelled.records.log_prob, rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.slow  # a second network and rollout to compile: minutes on CPU
@@ -134,13 +160,13 @@ def test_goal_match_replay_reproduces_the_rollout(setup):
     _, records, _, _ = segment(variables, loc_variables, params, carry, jax.random.PRNGKey(5), length)
     assert actor.pool_goal_locs(loc_variables, params, length, num_envs) is not None  # both used the table
     log_prob, value = replayed_log_prob_and_value(actor, variables, params, carry.agent_state, records,
-                                                  jax.random.PRNGKey(6), loc_variables)
+                                                  jax.random.PRNGKey(6), loc_variables, train=True)
     np.testing.assert_allclose(log_prob, records.log_prob, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(value, records.value, rtol=1e-4, atol=1e-4)
     per_step = Actor(actor.env, agent_cfg)
     per_step.pool_goal_locs = lambda *args: None  # the replay's other path: F_loc on each re-rendered goal
     log_prob_per_step, _ = replayed_log_prob_and_value(per_step, variables, params, carry.agent_state, records,
-                                                       jax.random.PRNGKey(6), loc_variables)
+                                                       jax.random.PRNGKey(6), loc_variables, train=True)
     np.testing.assert_allclose(log_prob_per_step, records.log_prob, rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match="loc_variables"):
         actor.replay(variables, params, carry.agent_state, records, jax.random.PRNGKey(6), train=False)

@@ -53,7 +53,7 @@ def _goal_locs(cfg, key, records: StepRecord):
 
 
 def _mid_episode_start(cfg, variables, key) -> policy.AgentState:
-    """The agent state after WARMUP acting steps (forgetting as at evaluation, as PPO rollouts act)."""
+    """The agent state after WARMUP acting steps, forgetting as at evaluation (flags both replays must ignore)."""
     records = _records(jax.random.fold_in(key, 1), WARMUP, cfg.embed_dim, first_is_start=True)
     obs = _embeddings(jax.random.fold_in(key, 2), WARMUP, cfg.embed_dim,
                       _goal_locs(cfg, jax.random.fold_in(key, 8), records))
