@@ -18,6 +18,9 @@ model) with the model's own agent settings (`MODELS`).  For each model, in `--ou
                                 made by this recipe (another recipe's rows are listed, not mixed in);
                                 under it, what STOP reads in each of those results (STOP precision
                                 and recall, P(STOP) and the target-distance head per distance bucket).
+A model whose training is another's is tested from that run: the forgetting module acts only at
+test time (unless agent.train_forgetting), so memonav_no_forgetting is memonav's run tested
+without it, as the paper's ablation is.
 Models can be run one at a time (`--models vgm`); the table gathers them all.  A training
 stopped by `run.time_limit_s` is resumed by the next call and evaluated once it ends; a run made
 by another recipe is refused.  Every model after the first starts from the first run's pretrained
@@ -28,6 +31,8 @@ reads, so these are the encoders each would pretrain (`--no-shared-encoders` pre
 from __future__ import annotations
 
 import argparse
+import copy
+import functools
 import json
 import os
 import subprocess
@@ -72,7 +77,15 @@ class Experiment:
     share_encoders: bool = True
 
     def run_dir(self, model: str) -> Path:
-        return self.out / "runs" / model
+        """The training run `model` is tested from: runs/<trained_as(model)>."""
+        return self.out / "runs" / self.trained_as(model)
+
+    def trained_as(self, model: str) -> str:
+        """The first model of `MODELS` whose training is `model`'s (itself where none is earlier):
+        the forgetting module acts only at test time (unless agent.train_forgetting), so
+        memonav_no_forgetting is memonav's run tested without it, as the paper's ablation is."""
+        own = training_config(self, model)
+        return next(m for m in MODELS if training_config(self, m) == own)
 
     def result_path(self, model: str, dataset: str) -> Path:
         return self.out / f"{model}__{dataset}.json"
@@ -83,7 +96,7 @@ class Experiment:
         if not self.share_encoders or has_checkpoint(self.run_dir(model)):
             return None
         for other in MODELS:
-            ready = other != model and (self.run_dir(other) / ENCODERS_FILE).is_file()
+            ready = self.run_dir(other) != self.run_dir(model) and (self.run_dir(other) / ENCODERS_FILE).is_file()
             if ready and not recipe_differences(self, other):
                 return self.run_dir(other)
         return None
@@ -94,7 +107,7 @@ class Experiment:
         source = self.encoder_source(model)
         shared = [f"run.encoders_from={source}"] if source else []
         return [sys.executable, "-m", "memonav_jax.train", "--config", self.config, "--run-dir", str(run_dir),
-                "--no-tensorboard", *resume, *self.overrides, *MODELS[model], *shared]
+                "--no-tensorboard", *resume, *self.overrides, *MODELS[self.trained_as(model)], *shared]
 
     def evaluate_command(self, model: str, dataset: str, out: Path) -> list[str]:
         limit = ["--limit", str(self.limit)] if self.limit else []
@@ -155,11 +168,25 @@ def add_train_wall(run_dir: Path, seconds: float) -> float:
 
 
 def expected_config(exp: Experiment, model: str) -> dict:
-    """The config this experiment trains `model` with, as a nested dict."""
+    """The config this experiment trains `model` with, as a nested dict (a fresh copy)."""
+    return copy.deepcopy(_loaded_config(exp, model))
+
+
+@functools.lru_cache(maxsize=64)
+def _loaded_config(exp: Experiment, model: str) -> dict:
     from memonav_jax import configlib
     from memonav_jax.config import load_config
 
     return configlib.to_dict(load_config(exp.config, [*exp.overrides, *MODELS[model]]))
+
+
+def training_config(exp: Experiment, model: str) -> dict:
+    """What training reads of `model`'s config: `expected_config` with agent.forgetting set aside
+    where training does not forget (agent.train_forgetting off)."""
+    cfg = expected_config(exp, model)
+    if not cfg["agent"]["train_forgetting"]:
+        cfg["agent"] = {**cfg["agent"], "forgetting": None}
+    return cfg
 
 
 def differing_keys(found: dict, expected: dict) -> list[str]:
@@ -179,7 +206,7 @@ def recipe_differences(exp: Experiment, model: str) -> list[str]:
     from memonav_jax import configlib
     from memonav_jax.config import load_config
 
-    return differing_keys(configlib.to_dict(load_config(str(saved))), expected_config(exp, model))
+    return differing_keys(configlib.to_dict(load_config(str(saved))), expected_config(exp, exp.trained_as(model)))
 
 
 def result_recipe_differences(exp: Experiment, model: str, result: dict) -> list[str]:
@@ -206,9 +233,10 @@ def forget_fraction(exp: Experiment, model: str) -> float:
 
 
 def train(exp: Experiment, model: str, runner: Runner, finished: Callable[[Path], bool] = run_finished) -> dict | None:
-    """Trains `model` unless its run is finished; returns its done.json record, or None when the
-    training stopped before its end (`run.time_limit_s`): the next call resumes it.  A run made
-    by another recipe is refused, so one table never mixes recipes."""
+    """Trains `model`'s run (`Experiment.trained_as`) unless it is finished; returns its done.json
+    record, or None when the training stopped before its end (`run.time_limit_s`): the next call
+    resumes it.  A run made by another recipe is refused, so one table never mixes recipes."""
+    model = exp.trained_as(model)
     differences = recipe_differences(exp, model)
     if differences:
         shown = ", ".join(differences[:8]) + (f" and {len(differences) - 8} more" if len(differences) > 8 else "")
@@ -268,7 +296,7 @@ def table(exp: Experiment, models: Sequence[str] = tuple(MODELS)) -> str:
     summaries hold the STOP diagnostics."""
     head = "| model | env-steps | " + " | ".join(f"{name} {a.upper()} | {name} {b.upper()}"
                                                for name, _, a, b in TABLE_COLUMNS) + " |"
-    rows, left_out, stops = [head, "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))], [], {}
+    rows, left_out, shared, stops = [head, "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))], [], [], {}
     for model in models:
         found = {d: json.loads(exp.result_path(model, d).read_text())
                  for _, d, _, _ in TABLE_COLUMNS if exp.result_path(model, d).exists()}
@@ -287,7 +315,11 @@ def table(exp: Experiment, models: Sequence[str] = tuple(MODELS)) -> str:
             if s and "stop/precision" in s:
                 stops[f"{model}, {d}"] = s
         rows.append(f"| {model} | {training['env_steps'] / 1e6:.2f} M | " + " | ".join(cells) + " |")
+        if exp.trained_as(model) != model:
+            tested = sorted(set(MODELS[model]) - set(MODELS[exp.trained_as(model)]))
+            shared.append(f"{model} is {exp.trained_as(model)}'s run tested with {', '.join(tested)}")
     note = ["", "Left out: " + "; ".join(left_out) + "."] if left_out else []
+    note += ["", "Shared runs: " + "; ".join(shared) + "."] if shared else []
     stop_section = ["", "What STOP reads in each result:", "", stop_markdown_table(stops, digits=3)] if stops else []
     return "\n".join(rows + note + stop_section) + "\n"
 

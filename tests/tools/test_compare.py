@@ -223,6 +223,24 @@ def test_models_without_the_forgetting_module_are_tested_without_forgetting(tmp_
                       "memonav_no_ltm": "0.2", "memonav_gcn": "0.2", "memonav_goal_match": "0.2"}
 
 
+def test_the_no_forgetting_ablation_is_memonavs_run_tested_without_forgetting(tmp_path):
+    exp, runner = experiment(tmp_path), FakeRunner()
+    assert {m: exp.trained_as(m) for m in compare.MODELS} == {**{m: m for m in compare.MODELS},
+                                                              "memonav_no_forgetting": "memonav"}
+    run(exp, ["memonav_no_forgetting", "memonav"], ["test_2goal"], runner)
+    assert runner.kinds() == ["memonav_jax.train"] + ["memonav_jax.evaluate"] * 2
+    train = runner.commands[0]
+    assert train[train.index("--run-dir") + 1] == str(exp.out / "runs" / "memonav")
+    assert "agent.forgetting=false" not in train
+    evals = runner.commands[1:]
+    assert {c[c.index("--checkpoint") + 1] for c in evals} == {str(exp.out / "runs" / "memonav")}
+    assert [c[c.index("--forget") + 1] for c in evals] == ["0.0", "0.2"]
+    assert not (exp.out / "runs" / "memonav_no_forgetting").exists()
+    text = compare.table(exp)
+    assert "| memonav | " in text and "| memonav_no_forgetting | " in text
+    assert "Shared runs: memonav_no_forgetting is memonav's run tested with agent.forgetting=false." in text
+
+
 def test_a_setting_moved_from_an_override_into_the_config_file_is_the_same_recipe(tmp_path):
     exp = experiment(tmp_path)
     run(exp, ["memonav"], ["test_1goal_hard"], FakeRunner())
