@@ -87,6 +87,7 @@ agent:
   direction_width: 64
   direction_near: false
   bearing_head: true
+  distance_loss: mse
 pretrain:
   steps: 300
   batch: 128
