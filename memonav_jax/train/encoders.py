@@ -44,11 +44,12 @@ def with_encoders(variables: dict, tree: dict) -> dict:
 
 
 def save(run_dir: str | Path, config: dict, variables: dict, loc_variables: dict, metrics: dict) -> None:
-    """Writes the run's encoders and the config (nested dict) that made them, atomically."""
+    """Writes the run's encoders and the config (nested dict) that made them, each atomically and the
+    tree last, so a run that finds the tree (tools/compare.py's encoder_source) finds both."""
     run_dir = Path(run_dir)
     data = serialization.to_bytes(jax.device_get(encoder_tree(variables, loc_variables)))
     meta = json.dumps({"config": config, "metrics": {k: float(v) for k, v in metrics.items()}}, indent=1)
-    for name, content in ((TREE_FILE, data), (META_FILE, meta.encode())):
+    for name, content in ((META_FILE, meta.encode()), (TREE_FILE, data)):
         partial = run_dir / (name + ".partial")
         partial.write_bytes(content)
         os.replace(partial, run_dir / name)
