@@ -329,6 +329,9 @@ def run(exp: Experiment, models: Sequence[str], datasets: Sequence[str], runner:
     """Trains and evaluates what is missing, then writes and returns table.md."""
     exp.out.mkdir(parents=True, exist_ok=True)
     for model in models:
+        if exp.trained_as(model) != model:
+            print(f"{model}: tested from {exp.trained_as(model)}'s run (their training is the same: the forgetting "
+                  "module acts at test time only)", flush=True)
         training = train(exp, model, runner, finished)
         if training is None:
             continue

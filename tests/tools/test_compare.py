@@ -223,7 +223,7 @@ def test_models_without_the_forgetting_module_are_tested_without_forgetting(tmp_
                       "memonav_no_ltm": "0.2", "memonav_gcn": "0.2", "memonav_goal_match": "0.2"}
 
 
-def test_the_no_forgetting_ablation_is_memonavs_run_tested_without_forgetting(tmp_path):
+def test_the_no_forgetting_ablation_is_memonavs_run_tested_without_forgetting(tmp_path, capsys):
     exp, runner = experiment(tmp_path), FakeRunner()
     assert {m: exp.trained_as(m) for m in compare.MODELS} == {**{m: m for m in compare.MODELS},
                                                               "memonav_no_forgetting": "memonav"}
@@ -236,6 +236,7 @@ def test_the_no_forgetting_ablation_is_memonavs_run_tested_without_forgetting(tm
     assert {c[c.index("--checkpoint") + 1] for c in evals} == {str(exp.out / "runs" / "memonav")}
     assert [c[c.index("--forget") + 1] for c in evals] == ["0.0", "0.2"]
     assert not (exp.out / "runs" / "memonav_no_forgetting").exists()
+    assert "memonav_no_forgetting: tested from memonav's run" in capsys.readouterr().out
     text = compare.table(exp)
     assert "| memonav | " in text and "| memonav_no_forgetting | " in text
     assert "Shared runs: memonav_no_forgetting is memonav's run tested with agent.forgetting=false." in text
