@@ -16,11 +16,15 @@ model) with the model's own agent settings (`MODELS`).  For each model, in `--ou
   table.md                      SR / SPL on 1-goal and PR / PPL on 2-, 3-, 4-goal with 95 %
                                 intervals, one row per model, from whatever JSON exists and was
                                 made by this recipe (another recipe's rows are listed, not mixed in);
-                                under it, what STOP reads in each of those results (STOP precision
-                                and recall, P(STOP) and the target-distance head per distance bucket).
+                                under it, the paper's Table 2 layout (the map models by their
+                                components: forgetting, LTM, GATv2) and what STOP reads in each of
+                                those results (STOP precision and recall, P(STOP) and the
+                                target-distance head per distance bucket).
 A model whose training is another's is tested from that run: the forgetting module acts only at
 test time (unless agent.train_forgetting), so memonav_no_forgetting is memonav's run tested
-without it, as the paper's ablation is.
+without it, as the paper's ablation is, and Table 2's "forgetting only" and "LTM only" rows
+(vgm_forgetting, memonav_gcn_no_forgetting) are VGM's and memonav_gcn's runs: its six rows take
+three trainings.
 Models can be run one at a time (`--models vgm`); the table gathers them all.  A training
 stopped by `run.time_limit_s` is resumed by the next call and evaluated once it ends; a run made
 by another recipe is refused.  Every model after the first starts from the first run's pretrained
@@ -46,7 +50,9 @@ from memonav_jax.cli import entry_point, error_exit, parse_with_overrides
 from memonav_jax.env.metrics import stop_markdown_table
 from memonav_jax.evaluate import record as result_record
 
-# name -> agent overrides on top of the recipe (paper Table 1 rows, Table 2 ablations, ours)
+# name -> agent overrides on top of the recipe: the paper's Table 1 rows, its Table 2 ablations (with
+# memonav_no_ltm, which Table 2 lacks), ours.  Table 2's "forgetting only" (vgm_forgetting) and "LTM
+# only" (memonav_gcn_no_forgetting) are VGM's and memonav_gcn's runs tested otherwise.
 MODELS: dict[str, tuple[str, ...]] = {
     "memonav": ("agent.variant=memonav",),
     "vgm": ("agent.variant=vgm",),
@@ -54,6 +60,8 @@ MODELS: dict[str, tuple[str, ...]] = {
     "memonav_no_forgetting": ("agent.variant=memonav", "agent.forgetting=false"),
     "memonav_no_ltm": ("agent.variant=memonav", "agent.ltm=none"),
     "memonav_gcn": ("agent.variant=memonav", "agent.graph=gcn"),
+    "vgm_forgetting": ("agent.variant=vgm", "agent.forgetting=true"),
+    "memonav_gcn_no_forgetting": ("agent.variant=memonav", "agent.graph=gcn", "agent.forgetting=false"),
     "memonav_goal_match": ("agent.variant=memonav", "agent.goal_match=true"),
 }
 DATASETS = ("test_1goal_hard", "test_2goal", "test_3goal", "test_4goal")
@@ -81,11 +89,12 @@ class Experiment:
         return self.out / "runs" / self.trained_as(model)
 
     def trained_as(self, model: str) -> str:
-        """The first model of `MODELS` whose training is `model`'s (itself where none is earlier):
-        the forgetting module acts only at test time (unless agent.train_forgetting), so
-        memonav_no_forgetting is memonav's run tested without it, as the paper's ablation is."""
+        """The model of `MODELS` with the fewest agent overrides (the first of those) whose training
+        is `model`'s: the forgetting module acts only at test time (unless agent.train_forgetting),
+        so memonav_no_forgetting is memonav's run tested without it, as the paper's ablation is,
+        vgm_forgetting VGM's tested with it, memonav_gcn_no_forgetting memonav_gcn's without it."""
         own = training_config(self, model)
-        return next(m for m in MODELS if training_config(self, m) == own)
+        return min((m for m in MODELS if training_config(self, m) == own), key=lambda m: len(MODELS[m]))
 
     def result_path(self, model: str, dataset: str) -> Path:
         return self.out / f"{model}__{dataset}.json"
@@ -292,36 +301,78 @@ def cell(summary: dict, key: str) -> str:
 def table(exp: Experiment, models: Sequence[str] = tuple(MODELS)) -> str:
     """The markdown table (paper Table 1 layout) from every evaluation JSON in `exp.out` trained by
     this experiment's recipe; results of another recipe are listed under the table, not mixed in.
-    Under it, `stop_markdown_table` of those results, one row per (model, dataset), where their
-    summaries hold the STOP diagnostics."""
+    Under it, the paper's Table 2 layout of the map models (`component_table`) and
+    `stop_markdown_table` of those results, one row per (model, dataset), where their summaries
+    hold the STOP diagnostics."""
+    included, left_out = included_results(exp, models)
     head = "| model | env-steps | " + " | ".join(f"{name} {a.upper()} | {name} {b.upper()}"
                                                for name, _, a, b in TABLE_COLUMNS) + " |"
-    rows, left_out, shared, stops = [head, "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))], [], [], {}
+    rows = [head, "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))]
+    rows += [f"| {model} | {env_steps / 1e6:.2f} M | " + " | ".join(result_cells(found, both=True)) + " |"
+             for model, (env_steps, found) in included.items()]
+    shared = [f"{m} is {exp.trained_as(m)}'s run tested with "
+              + ", ".join(sorted(set(MODELS[m]) - set(MODELS[exp.trained_as(m)]))) for m in included
+              if exp.trained_as(m) != m]
+    stops = {f"{m}, {d}": s for m, (_, found) in included.items() for d, s in found.items() if "stop/precision" in s}
+    note = ["", "Left out: " + "; ".join(left_out) + "."] if left_out else []
+    note += ["", "Shared runs: " + "; ".join(shared) + "."] if shared else []
+    components = component_table(exp, included)
+    component_section = ["", "The paper's Table 2 layout (its components in each model):", "", components] \
+        if components else []
+    stop_section = ["", "What STOP reads in each result:", "", stop_markdown_table(stops, digits=3)] if stops else []
+    return "\n".join(rows + note + component_section + stop_section) + "\n"
+
+
+def included_results(exp: Experiment, models: Sequence[str]) -> tuple[dict, list[str]]:
+    """({model: (env-steps, {dataset: summary})} of the models with results of this recipe, in the
+    order of `models`; ["model (why)"] of those whose results are of another recipe)."""
+    included, left_out = {}, []
     for model in models:
         found = {d: json.loads(exp.result_path(model, d).read_text())
                  for _, d, _, _ in TABLE_COLUMNS if exp.result_path(model, d).exists()}
         if not found:
             continue
         first = next(iter(found.values()))
-        training = first["training"]
         differences = result_recipe_differences(exp, model, first)
         if differences:
             left_out.append(f"{model} (trained by another recipe: {', '.join(differences[:4])})")
             continue
-        cells = []
-        for _, d, a, b in TABLE_COLUMNS:
-            s = dataset_summary(found[d], d) if d in found else None
-            cells += [cell(s, a), cell(s, b)] if s else ["—", "—"]
-            if s and "stop/precision" in s:
-                stops[f"{model}, {d}"] = s
-        rows.append(f"| {model} | {training['env_steps'] / 1e6:.2f} M | " + " | ".join(cells) + " |")
-        if exp.trained_as(model) != model:
-            tested = sorted(set(MODELS[model]) - set(MODELS[exp.trained_as(model)]))
-            shared.append(f"{model} is {exp.trained_as(model)}'s run tested with {', '.join(tested)}")
-    note = ["", "Left out: " + "; ".join(left_out) + "."] if left_out else []
-    note += ["", "Shared runs: " + "; ".join(shared) + "."] if shared else []
-    stop_section = ["", "What STOP reads in each result:", "", stop_markdown_table(stops, digits=3)] if stops else []
-    return "\n".join(rows + note + stop_section) + "\n"
+        included[model] = (first["training"]["env_steps"], {d: dataset_summary(r, d) for d, r in found.items()})
+    return included, left_out
+
+
+def result_cells(found: dict, both: bool) -> list[str]:
+    """The cells of one model's row: SR (and SPL) on 1-goal, PR (and PPL) on 2-, 3-, 4-goal, "—"
+    where a dataset has no result; both=False leaves SPL and PPL out."""
+    cells = []
+    for _, d, a, b in TABLE_COLUMNS:
+        s = found.get(d)
+        keys = (a, b) if both else (a,)
+        cells += [cell(s, k) for k in keys] if s else ["—"] * len(keys)
+    return cells
+
+
+def components_of(exp: Experiment, model: str) -> tuple[bool, bool, bool] | None:
+    """(forgetting, LTM, GATv2 working memory) of a map model of the paper; None for the others
+    (CNN-LSTM has no map, goal_match is beyond the paper)."""
+    agent = expected_config(exp, model)["agent"]
+    if agent["variant"] == "cnnlstm" or agent["goal_match"]:
+        return None
+    return bool(agent["forgetting"]), agent["ltm"] != "none", agent["graph"] == "gatv2"
+
+
+def component_table(exp: Experiment, included: dict) -> str:
+    """The paper's Table 2 layout: one row per included map model, ordered by its components
+    (none = VGM first, all three = MemoNav last), "✓" per component; "" when there is none."""
+    rows = [(components_of(exp, m), m, found) for m, (_, found) in included.items()]
+    rows = sorted(((c, m, found) for c, m, found in rows if c is not None), key=lambda r: (sum(r[0]), r[0][::-1]))
+    if not rows:
+        return ""
+    mark = lambda on: "✓" if on else ""
+    head = ["| Forget | LTM | WM | model | " + " | ".join(f"{name} {a.upper()}" for name, _, a, _ in TABLE_COLUMNS)
+            + " |", "|---|---|---|---|" + "---|" * len(TABLE_COLUMNS)]
+    return "\n".join(head + [f"| {' | '.join(mark(x) for x in c)} | {m} | " + " | ".join(result_cells(found, both=False))
+                             + " |" for c, m, found in rows])
 
 
 def run(exp: Experiment, models: Sequence[str], datasets: Sequence[str], runner: Runner = subprocess_runner,

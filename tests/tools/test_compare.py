@@ -177,7 +177,7 @@ def test_table_has_one_row_per_model_with_intervals(tmp_path):
     exp = experiment(tmp_path)
     run(exp, ["memonav", "vgm"], ["test_1goal_hard", "test_4goal"], FakeRunner())
     text = (exp.out / "table.md").read_text()
-    lines = text.strip().splitlines()
+    lines = text.strip().split("\n\n")[0].splitlines()  # the main table, before the sections under it
     assert len(lines) == 4 and lines[2].startswith("| memonav |") and lines[3].startswith("| vgm |")
     assert "70.0 [69.0, 71.0]" in lines[2] and "50.0 [49.0, 51.0]" in lines[3]
     assert lines[2].count("—") == 4  # 2- and 3-goal not evaluated
@@ -198,8 +198,8 @@ def test_what_stop_reads_is_tabled_under_the_results_that_hold_it(tmp_path):
          **{f"stop/closeness_{b}": p for b, p in zip(buckets, (0.8, 0.6, 0.3, None))}})
     path.write_text(json.dumps(result))
     lines = compare.table(exp).strip().splitlines()
-    assert lines[5] == "What STOP reads in each result:"
-    rows = [x for x in lines[7:] if x.startswith("| ") and "---" not in x][1:]
+    at = lines.index("What STOP reads in each result:")
+    rows = [x for x in lines[at + 2:] if x.startswith("| ") and "---" not in x][1:]
     assert rows == ["| vgm, test_4goal | 0.250 | 0.750 | 0.300 / 0.200 / 0.100 / 0.012 | 0.300 / 0.200 / 0.100 / "
                     "0.010 | 3.000 (0.500 / 2.500 / 9.000) | 0.800 / 0.600 / 0.300 / – |"]
 
@@ -220,13 +220,15 @@ def test_models_without_the_forgetting_module_are_tested_without_forgetting(tmp_
     forget = {m: exp.evaluate_command(m, "test_2goal", tmp_path / "x.json") for m in compare.MODELS}
     forget = {m: c[c.index("--forget") + 1] for m, c in forget.items()}
     assert forget == {"memonav": "0.2", "vgm": "0.0", "cnnlstm": "0.0", "memonav_no_forgetting": "0.0",
-                      "memonav_no_ltm": "0.2", "memonav_gcn": "0.2", "memonav_goal_match": "0.2"}
+                      "memonav_no_ltm": "0.2", "memonav_gcn": "0.2", "vgm_forgetting": "0.2",
+                      "memonav_gcn_no_forgetting": "0.0", "memonav_goal_match": "0.2"}
 
 
 def test_the_no_forgetting_ablation_is_memonavs_run_tested_without_forgetting(tmp_path, capsys):
     exp, runner = experiment(tmp_path), FakeRunner()
-    assert {m: exp.trained_as(m) for m in compare.MODELS} == {**{m: m for m in compare.MODELS},
-                                                              "memonav_no_forgetting": "memonav"}
+    assert {m: exp.trained_as(m) for m in compare.MODELS} == {
+        **{m: m for m in compare.MODELS}, "memonav_no_forgetting": "memonav", "vgm_forgetting": "vgm",
+        "memonav_gcn_no_forgetting": "memonav_gcn"}
     run(exp, ["memonav_no_forgetting", "memonav"], ["test_2goal"], runner)
     assert runner.kinds() == ["memonav_jax.train"] + ["memonav_jax.evaluate"] * 2
     train = runner.commands[0]
@@ -240,6 +242,21 @@ def test_the_no_forgetting_ablation_is_memonavs_run_tested_without_forgetting(tm
     text = compare.table(exp)
     assert "| memonav | " in text and "| memonav_no_forgetting | " in text
     assert "Shared runs: memonav_no_forgetting is memonav's run tested with agent.forgetting=false." in text
+
+
+def test_table_2_orders_the_map_models_by_their_components_from_three_trainings(tmp_path):
+    exp, runner = experiment(tmp_path), FakeRunner()
+    models = ["memonav", "memonav_gcn_no_forgetting", "vgm_forgetting", "memonav_no_forgetting", "vgm",
+              "memonav_gcn", "cnnlstm"]
+    run(exp, models, ["test_1goal_hard"], runner)
+    trained = [c[c.index("--run-dir") + 1] for c in runner.commands if c[2] == "memonav_jax.train"]
+    assert [Path(t).name for t in trained] == ["memonav", "memonav_gcn", "vgm", "cnnlstm"]
+    section = compare.table(exp).split("The paper's Table 2 layout (its components in each model):")[1]
+    rows = [line for line in section.strip().splitlines() if line.startswith("| ")][1:]  # the header dropped
+    assert [[c.strip() for c in r.strip("|").split("|")][:4] for r in rows] == [
+        ["", "", "", "vgm"], ["✓", "", "", "vgm_forgetting"], ["", "✓", "", "memonav_gcn_no_forgetting"],
+        ["✓", "✓", "", "memonav_gcn"], ["", "✓", "✓", "memonav_no_forgetting"], ["✓", "✓", "✓", "memonav"]]
+    assert rows[0].endswith("| 50.0 [49.0, 51.0] | — | — | — |")  # the fake VGM's SR; no multi-goal set run
 
 
 def test_a_setting_moved_from_an_override_into_the_config_file_is_the_same_recipe(tmp_path):
