@@ -93,11 +93,15 @@ def test_segment_embeddings_and_gradients_equal_per_step(setup, capacity):
 
 
 @pytest.mark.slow
-def test_the_training_replay_reproduces_the_rollout(setup):
-    """PPO's ratio is 1 before its first step: the rollout acts as the training replay (train=True,
-    forgetting off: agent.train_forgetting is) runs the policy, although the config has forgetting on."""
+@pytest.mark.parametrize("train_forgetting", [False, True])
+def test_the_training_replay_reproduces_the_rollout(setup, train_forgetting):
+    """PPO's ratio is 1 before its first step: the rollout acts as the training replay (train=True)
+    runs the policy, forgetting off although the config has it on (agent.train_forgetting off, the
+    paper's), or forgetting in both (on: the step-by-step replay)."""
     cfg, actor, params, variables, loc_variables = setup
     assert cfg.agent.forgetting and not cfg.agent.train_forgetting
+    if train_forgetting:
+        actor = Actor(actor.env, dataclasses.replace(cfg.agent, train_forgetting=True))
     num_envs, length = 3, 12
     carry = initial_carry(actor, params, jax.random.PRNGKey(4), num_envs)
     start = carry.agent_state
@@ -106,7 +110,7 @@ def test_the_training_replay_reproduces_the_rollout(setup):
     assert actor.goal_table(variables, params, length + 1, num_envs) is not None  # the rollout used the table
     nodes = end.agent_state.memory.valid.sum(-1)
     assert int(nodes.max()) * cfg.agent.forget_fraction >= 1  # forgetting at test time would mask a node
-    assert not bool(end.agent_state.memory.forgotten.any())
+    assert bool(end.agent_state.memory.forgotten.any()) == train_forgetting
     log_prob, value = replayed_log_prob_and_value(actor, variables, params, start, records, jax.random.PRNGKey(6),
                                                   train=True)
     np.testing.assert_allclose(log_prob, records.log_prob, rtol=1e-4, atol=1e-4)
