@@ -189,17 +189,19 @@ def with_other_goals(obs: ImageObservation) -> ImageObservation:
 def held_out_scores(actor: Actor, cfg: VisPretrainConfig, state: DirectionState, env_params: EnvParams, key):
     """{"vis_pretrain/val_loss", "vis_pretrain/val_within_45deg" (and "vis_pretrain/val_near_accuracy")}
     of the head on `cfg.batch` random views of `env_params`'s episodes (e.g. the val houses'),
-    drawn as in training (`near_share`), without an update; and "vis_pretrain/val_within_45deg_other_goal",
-    the same views scored with each view given another view's goal panorama: as high as
-    val_within_45deg when the head reads the current view alone (the layout's open directions),
-    not the goal."""
+    drawn as in training (`near_share`), without an update; and the same scores with the suffix
+    "_other_goal" ("vis_pretrain/val_within_45deg_other_goal", "vis_pretrain/val_near_accuracy_other_goal"),
+    the views scored with each view given another view's goal panorama: as high as without the
+    suffix when the head reads the current view alone (the layout's open directions, or a look of
+    being near some goal), not the goal."""
     views = sample_views(actor, env_params, key, cfg.batch, cfg.near_share)
     pred = predict(actor, cfg, state.variables, state.head, views.obs)
     blind = predict(actor, cfg, state.variables, state.head, with_other_goals(views.obs))
     success = actor.env.config.success_distance
+    blind_scores = scores(cfg, blind, views, success, "vis_pretrain/val_")
     return {"vis_pretrain/val_loss": pretraining_loss(cfg, pred, views, success),
             **scores(cfg, pred, views, success, "vis_pretrain/val_"),
-            "vis_pretrain/val_within_45deg_other_goal": within_45deg(blind[:, :2], views.offset)}
+            **{f"{name}_other_goal": value for name, value in blind_scores.items()}}
 
 
 def pretrain_direction(actor: Actor, cfg: VisPretrainConfig, env_params: EnvParams, variables: dict, key,

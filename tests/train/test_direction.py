@@ -8,6 +8,7 @@ compilation cache compiles each once for the module.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from functools import partial
 from types import SimpleNamespace
@@ -131,6 +132,20 @@ def test_an_update_changes_f_vis_and_its_input_statistics_only(setup):
                    if not all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(before[name]),
                                                                     jax.tree_util.tree_leaves(after[name])))}
         assert changed == {"visual_encoder"}, collection
+
+
+@pytest.mark.slow
+def test_with_the_near_target_the_held_out_scores_add_its_accuracy_with_the_true_and_another_goal(setup):
+    cfg, actor, _, val, variables, _ = setup
+    vcfg = dataclasses.replace(cfg.vis_pretrain, near_coef=1.0, near_share=0.5)
+    state = direction.new_state(actor, vcfg, variables, jax.random.PRNGKey(1))
+    scores = jax.jit(lambda s: direction.held_out_scores(actor, vcfg, s, val, jax.random.PRNGKey(0)))(state)
+    views = jax.jit(lambda k: direction.sample_views(actor, val, k, vcfg.batch, vcfg.near_share))(jax.random.PRNGKey(0))
+    near = np.asarray(views.distance) < actor.env.config.success_distance
+    for obs, suffix in ((views.obs, ""), (direction.with_other_goals(views.obs), "_other_goal")):
+        logit = np.asarray(jax.jit(lambda s, o: direction.predict(actor, vcfg, s.variables, s.head, o))(state, obs))[:, 2]
+        np.testing.assert_allclose(scores[f"vis_pretrain/val_near_accuracy{suffix}"], np.mean((logit > 0) == near))
+    assert {"vis_pretrain/val_within_45deg_other_goal", "vis_pretrain/val_near_accuracy_other_goal"} <= set(scores)
 
 
 def test_the_policy_head_is_the_pretrained_heads_cos_sin():
