@@ -98,6 +98,13 @@ def test_the_goal_match_recipe_is_the_ppo_recipe_with_goal_match_only():
     assert preset_of(ppo.agent) == preset_of(paper) and ppo.agent.embed_dim == paper.embed_dim
 
 
+def test_the_near_recipe_is_the_ppo_recipe_with_the_near_pretraining_target_only():
+    near = load_config(str(CONFIGS / "memonav_near.yaml"))
+    assert near == load_config(str(CONFIGS / "memonav_ppo.yaml"),
+                               ["vis_pretrain.near_coef=1.0", "vis_pretrain.near_share=0.5"])
+    assert not near.agent.direction_input and not near.agent.goal_match  # the policy reads F_vis only
+
+
 def test_a_variant_override_of_a_built_config_applies_the_preset_only_when_the_variant_changes():
     ablated = configlib.apply_overrides(Config(), ["agent.ltm=recurrent"])
     assert configlib.apply_overrides(ablated, ["agent.variant=memonav"]).agent.ltm == "recurrent"
