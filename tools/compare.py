@@ -328,8 +328,11 @@ def included_results(exp: Experiment, models: Sequence[str]) -> tuple[dict, list
     order of `models`; ["model (why)"] of those whose results are of another recipe)."""
     included, left_out = {}, []
     for model in models:
-        found = {d: json.loads(exp.result_path(model, d).read_text())
-                 for _, d, _, _ in TABLE_COLUMNS if exp.result_path(model, d).exists()}
+        paths = [exp.result_path(model, d) for _, d, _, _ in TABLE_COLUMNS if exp.result_path(model, d).exists()]
+        found, unusable = read_results(paths)
+        if unusable:
+            left_out.append(f"{model} ({'; '.join(unusable)})")
+            continue
         if not found:
             continue
         first = next(iter(found.values()))
@@ -339,6 +342,26 @@ def included_results(exp: Experiment, models: Sequence[str]) -> tuple[dict, list
             continue
         included[model] = (first["training"]["env_steps"], {d: dataset_summary(r, d) for d, r in found.items()})
     return included, left_out
+
+
+def read_results(paths: Sequence[Path]) -> tuple[dict, list[str]]:
+    """({dataset: result} of the result JSONs at `paths`, [why each unusable one cannot be used]):
+    a file that is not JSON, or one without the training record that `evaluate` adds (an
+    evaluation JSON of memonav_jax.evaluate copied in by hand), is reported, not read."""
+    found, unusable = {}, []
+    for path in paths:
+        dataset = path.stem.split("__", 1)[1]
+        try:
+            result = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            unusable.append(f"{path.name} is not a JSON file: delete it and run the same command again")
+            continue
+        if not isinstance(result, dict) or "training" not in result:
+            unusable.append(f"{path.name} has no training record, so it was not written by tools/compare: "
+                            "delete it and let tools/compare evaluate the model")
+            continue
+        found[dataset] = result
+    return found, unusable
 
 
 def result_cells(found: dict, both: bool) -> list[str]:

@@ -215,6 +215,20 @@ def test_the_table_leaves_out_results_of_another_recipe(tmp_path):
     assert "Left out: vgm (trained by another recipe: bc.updates)." in text
 
 
+def test_the_table_reports_result_files_it_cannot_use_instead_of_failing(tmp_path):
+    exp = experiment(tmp_path)
+    run(exp, ["memonav", "vgm", "cnnlstm"], ["test_1goal_hard"], FakeRunner())
+    by_hand = exp.result_path("vgm", "test_1goal_hard")  # an evaluate JSON copied in: no training record
+    result = json.loads(by_hand.read_text())
+    del result["training"]
+    by_hand.write_text(json.dumps(result))
+    exp.result_path("cnnlstm", "test_1goal_hard").write_text('{"datasets": ')  # cut off mid-write
+    text = compare.table(exp)
+    assert "| memonav |" in text and "| vgm |" not in text and "| cnnlstm |" not in text
+    assert "vgm (vgm__test_1goal_hard.json has no training record, so it was not written by tools/compare" in text
+    assert "cnnlstm (cnnlstm__test_1goal_hard.json is not a JSON file: delete it" in text
+
+
 def test_models_without_the_forgetting_module_are_tested_without_forgetting(tmp_path):
     exp = experiment(tmp_path)
     forget = {m: exp.evaluate_command(m, "test_2goal", tmp_path / "x.json") for m in compare.MODELS}
